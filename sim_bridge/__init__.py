@@ -1,0 +1,1 @@
+"""A PX4-like MAVLink point-mass multi-vehicle simulator."""
