@@ -1,0 +1,321 @@
+"""One MAVLink 2 link: pymavlink's codec over an asyncio datagram endpoint or a serial tty.
+
+No mavutil, no threads: the event loop calls the link's receiver when bytes arrive (the one
+receive path the link owns), it parses them with its own ``MAVLink`` object and hands every
+message to the subscriber queues. Malformed input is counted in ``stats``, never raised.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import logging
+import os
+import time
+from collections.abc import AsyncIterator, Iterable
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from .url import Endpoint, parse_url  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+SIGNING_EPOCH = 1420070400  # MAVLink signing timestamps count 10 us units from 2015-01-01
+QUEUE_SIZE = 512
+
+
+def signing_timestamp(now: float | None = None) -> int:
+    """The MAVLink 2 signing timestamp for UNIX time ``now`` (a peer rejects the default 0)."""
+    return int(((time.time() if now is None else now) - SIGNING_EPOCH) * 1e5)
+
+
+def rx_time(msg) -> float:
+    """UNIX time at which the link received ``msg`` (set on every received message)."""
+    return getattr(msg, "_rx_time", float("nan"))
+
+
+class LinkClosed(ConnectionError):
+    """Raised by ``send`` after ``close``."""
+
+
+class _Datagrams(asyncio.DatagramProtocol):
+    def __init__(self, link: "MavlinkLink") -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.link._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable
+        self.link._stats["rx_errors"] += 1
+
+
+class _SerialPort:
+    """A raw, non-blocking tty driven by loop.add_reader/add_writer (no pyserial)."""
+
+    def __init__(self, link: "MavlinkLink", device: str, baud: int) -> None:
+        import termios
+        import tty
+
+        self.link = link
+        self.loop = asyncio.get_running_loop()
+        self.fd = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            tty.setraw(self.fd)
+            attrs = termios.tcgetattr(self.fd)
+            speed = getattr(termios, f"B{baud}", None)
+            if speed is None:
+                raise ValueError(f"serial {device}: baud rate {baud} not supported by this system")
+            attrs[4] = attrs[5] = speed
+            attrs[2] |= termios.CLOCAL | termios.CREAD
+            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+        except BaseException:
+            os.close(self.fd)
+            raise
+        self.out = bytearray()
+        self.loop.add_reader(self.fd, self._readable)
+
+    def _readable(self) -> None:
+        try:
+            data = os.read(self.fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError as e:  # EIO when the other end of a pty went away
+            self.link._stats["rx_errors"] += 1
+            if e.errno == errno.EIO:
+                self.loop.remove_reader(self.fd)
+            return
+        if data:
+            self.link._on_stream(data)
+
+    def write(self, data: bytes) -> None:
+        if self.out:  # keep order behind what is already queued
+            self.out += data
+            return
+        try:
+            n = os.write(self.fd, data)
+        except BlockingIOError:
+            n = 0
+        if n < len(data):
+            self.out += data[n:]
+            self.loop.add_writer(self.fd, self._writable)
+
+    def _writable(self) -> None:
+        try:
+            n = os.write(self.fd, self.out)
+        except BlockingIOError:
+            return
+        del self.out[:n]
+        if not self.out:
+            self.loop.remove_writer(self.fd)
+
+    def close(self) -> None:
+        self.loop.remove_reader(self.fd)
+        self.loop.remove_writer(self.fd)
+        os.close(self.fd)
+
+
+class MavlinkLink:
+    """A MAVLink 2 link to one peer (autopilot or simulator).
+
+    ``udpin``: replies go to the last address that sent a valid MAVLink frame (a datagram of
+    garbage never steals the link). ``udpout``: always to the given remote. ``serial``: the tty.
+    """
+
+    def __init__(self, endpoint: Endpoint, mav: mavlink2.MAVLink) -> None:
+        self.endpoint = endpoint
+        self.mav = mav
+        self.remote: tuple | None = (endpoint.host, endpoint.port) if endpoint.scheme == "udpout" else None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._serial: _SerialPort | None = None
+        self._subs: list[tuple[asyncio.Queue, frozenset[str] | None]] = []
+        self._closed = False
+        self._stats = dict(rx=0, tx=0, rx_bytes=0, tx_bytes=0, datagrams=0, bad_crc=0, parse_errors=0,
+                           bad_signature=0, unknown=0, dropped=0, tx_unrouted=0, tx_errors=0, rx_errors=0)
+
+    # ----- opening and closing -----
+    @classmethod
+    async def open(cls, url: str | Endpoint, source_system: int = 1, source_component: int = 191,
+                   signing_key: bytes | None = None, *, link_id: int = 0,
+                   accept_unsigned: Iterable[str] = ()) -> "MavlinkLink":
+        """Open a link. ``signing_key`` (32 bytes) signs everything sent and rejects every
+        unsigned, wrong-key or replayed frame except message types in ``accept_unsigned``."""
+        ep = url if isinstance(url, Endpoint) else parse_url(url)
+        for name, v in (("source_system", source_system), ("source_component", source_component)):
+            if not 1 <= int(v) <= 255:
+                raise ValueError(f"MavlinkLink: {name} must be 1..255, got {v}")
+        mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        mav.robust_parsing = True  # bad bytes come back as BAD_DATA messages instead of exceptions
+        if signing_key is not None:
+            setup_signing(mav, signing_key, link_id=link_id, accept_unsigned=accept_unsigned)
+        link = cls(ep, mav)
+        loop = asyncio.get_running_loop()
+        if ep.scheme == "serial":
+            link._serial = _SerialPort(link, ep.device, ep.baud)
+        elif ep.scheme == "udpin":
+            link._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Datagrams(link), local_addr=(ep.host, ep.port))
+        else:
+            link._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Datagrams(link), local_addr=("0.0.0.0", ep.local_port))
+        return link
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._transport is not None:
+            self._transport.close()
+        if self._serial is not None:
+            self._serial.close()
+        for q, _ in self._subs:  # wake every reader: None means "link closed"
+            if q.full():
+                q.get_nowait()
+            q.put_nowait(None)
+        self._subs.clear()
+
+    async def __aenter__(self) -> "MavlinkLink":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def local_address(self) -> tuple | None:
+        return self._transport.get_extra_info("sockname") if self._transport else None
+
+    @property
+    def stats(self) -> dict:
+        """Counters: rx/tx (messages), rx_bytes/tx_bytes, datagrams, bad_crc, parse_errors,
+        bad_signature, unknown (ids not in the dialect), dropped (subscriber queue full),
+        tx_unrouted (udpin before any peer spoke), tx_errors, rx_errors; signing counts."""
+        s = dict(self._stats)
+        if self.mav.signing.secret_key is not None:
+            s.update(sig_good=self.mav.signing.goodsig_count, sig_bad=self.mav.signing.badsig_count,
+                     sig_rejected_unsigned=self.mav.signing.reject_count)
+        return s
+
+    # ----- sending -----
+    def send(self, msg: mavlink2.MAVLink_message) -> None:
+        """Encode (and sign, if a key is set) ``msg`` and send it now. Never blocks."""
+        if self._closed:
+            raise LinkClosed(f"MAVLink link {self.endpoint} is closed")
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        if self._serial is not None:
+            self._serial.write(buf)
+        elif self.remote is None:
+            self._stats["tx_unrouted"] += 1
+            return
+        else:
+            try:
+                self._transport.sendto(buf, self.remote)
+            except OSError:
+                self._stats["tx_errors"] += 1
+                return
+        self._stats["tx"] += 1
+        self._stats["tx_bytes"] += len(buf)
+
+    # ----- receiving -----
+    def subscribe(self, type_names: Iterable[str] | None = None, maxsize: int = QUEUE_SIZE) -> asyncio.Queue:
+        """A queue receiving every message (or those whose type is in ``type_names``).
+        When it is full the oldest message is dropped (counted); ``None`` arrives on close."""
+        q: asyncio.Queue = asyncio.Queue(maxsize)
+        if self._closed:
+            q.put_nowait(None)
+            return q
+        self._subs.append((q, frozenset(type_names) if type_names is not None else None))
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue) -> None:
+        self._subs = [(s, f) for s, f in self._subs if s is not q]
+
+    async def messages(self, type_names: Iterable[str] | None = None) -> AsyncIterator[mavlink2.MAVLink_message]:
+        """``async for msg in link.messages(): ...`` until the link closes."""
+        q = self.subscribe(type_names)
+        try:
+            while (msg := await q.get()) is not None:
+                yield msg
+        finally:
+            self.unsubscribe(q)
+
+    def _on_datagram(self, data: bytes, addr) -> None:
+        self._stats["datagrams"] += 1
+        if self._dispatch(self._parse(data)) and self.endpoint.scheme == "udpin":
+            self.remote = addr
+        # A datagram carries whole frames: a truncated tail must not poison the next one.
+        if self.mav.buf_len():
+            self._stats["parse_errors"] += 1
+            self._reset_parser()
+
+    def _on_stream(self, data: bytes) -> None:
+        self._dispatch(self._parse(data))
+
+    def _reset_parser(self) -> None:
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+    def _parse(self, data: bytes) -> list:
+        self._stats["rx_bytes"] += len(data)
+        try:
+            return self.mav.parse_buffer(data) or []
+        except Exception:  # robust_parsing should prevent this; count it and start afresh
+            self._stats["parse_errors"] += 1
+            self._reset_parser()
+            return []
+
+    def _dispatch(self, msgs: list) -> int:
+        good = 0
+        now = time.time()
+        for m in msgs:
+            name = m.get_type()
+            if name == "BAD_DATA":
+                reason = str(getattr(m, "reason", ""))
+                key = ("bad_crc" if "CRC" in reason else "bad_signature" if "signature" in reason
+                       else "parse_errors")
+                self._stats[key] += 1
+                continue
+            if name.startswith("UNKNOWN_"):
+                self._stats["unknown"] += 1
+                continue
+            good += 1
+            self._stats["rx"] += 1
+            m._rx_time = now
+            for q, names in self._subs:
+                if names is not None and name not in names:
+                    continue
+                if q.full():  # keep the newest: a slow reader loses the oldest message
+                    q.get_nowait()
+                    self._stats["dropped"] += 1
+                q.put_nowait(m)
+        return good
+
+
+def setup_signing(mav: mavlink2.MAVLink, key: bytes, *, link_id: int = 0,
+                  accept_unsigned: Iterable[str] = ()) -> None:
+    """MAVLink 2 signing on a pymavlink ``MAVLink`` object: sign outgoing, verify incoming."""
+    if not isinstance(key, (bytes, bytearray)) or len(key) != 32:
+        raise ValueError(f"MAVLink signing key must be 32 bytes, got "
+                         f"{len(key) if isinstance(key, (bytes, bytearray)) else type(key).__name__}")
+    if not 0 <= link_id <= 255:
+        raise ValueError(f"MAVLink signing link_id must be 0..255, got {link_id}")
+    allowed = {getattr(mavlink2, f"MAVLINK_MSG_ID_{n}") for n in accept_unsigned}
+    mav.signing.secret_key = bytes(key)
+    mav.signing.link_id = link_id
+    mav.signing.timestamp = signing_timestamp()
+    mav.signing.sign_outgoing = True
+    mav.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id in allowed
+
+
+async def send_heartbeats(link: MavlinkLink, period: float = 1.0) -> None:
+    """Our own 1 Hz HEARTBEAT (onboard controller), as MAVSDK sends; run it as a task."""
+    while not link.closed:
+        link.send(link.mav.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+                                            mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE))
+        await asyncio.sleep(period)
