@@ -300,6 +300,7 @@ def make_formation(name: str, ids: Iterable[int], leaders: Iterable[int], edges_
         nominal = np.asarray(nominal_positions, float)
     pairs: dict[tuple[int, int], np.ndarray | None] = {}
     order: list[tuple[int, int]] = []
+    first_dim = None
     for k, (i_id, j_id) in enumerate(edges_ids):
         for a in (i_id, j_id):
             if a not in index:
@@ -311,7 +312,9 @@ def make_formation(name: str, ids: Iterable[int], leaders: Iterable[int], edges_
             if nominal is None:
                 raise FormationError(f"{loc(f'edges[{k}]')} ({i_id}, {j_id}): no bearing and no nominal_positions")
             g = bearings_from_positions(nominal[[index[i_id], index[j_id]]], np.array([[0, 1]]))[0]
-        dim = nominal.shape[1] if nominal is not None else g.shape[0]
+        if first_dim is None:
+            first_dim = nominal.shape[1] if nominal is not None else g.shape[0]
+        dim = first_dim
         if g.shape != (dim,) or not np.all(np.isfinite(g)):
             raise FormationError(f"{loc(f'edges[{k}]')} ({i_id}, {j_id}): bearing must be {dim} finite numbers, got {g.tolist()}")
         norm = float(np.linalg.norm(g))
