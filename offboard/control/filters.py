@@ -1,0 +1,104 @@
+"""Discrete-time filters with explicit state: Butterworth low-pass (SOS) and a dirty differentiator.
+
+Both act element-wise on arrays of any fixed shape (agents x axes x batch), one sample per call.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import signal
+
+NYQUIST_FRACTION = 0.45  # the cut-off is clamped below this fraction of the sample rate
+
+
+def saturate_norm(x: np.ndarray, limit: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Scale rows of x (..., d) to norm <= limit; returns (x, saturated (...)).
+
+    ``limit=None`` returns x unchanged (the same values, bit for bit). Non-finite rows become 0
+    and count as saturated: a limit means the output is always a usable number.
+    """
+    if limit is None:
+        return x, np.zeros(x.shape[:-1], dtype=bool)
+    with np.errstate(invalid="ignore", over="ignore"):
+        norm = np.linalg.norm(x, axis=-1)
+    finite = np.isfinite(norm) & np.all(np.isfinite(x), axis=-1)
+    over = ~finite | (norm > limit)
+    scale = np.where(finite & over, limit / np.where(over & finite, norm, 1.0), 1.0)
+    out = np.where(finite[..., None], x * scale[..., None], 0.0)
+    return out, over
+
+
+class ButterworthFilter:
+    """Butterworth low-pass of order ``order`` and cut-off ``cutoff_hz``, designed for the sample
+    interval ``dt`` passed to ``step`` (redesigned, state carried over, whenever dt changes).
+
+    Implemented with ``scipy.signal.sosfilt`` and its ``zi`` state, vectorised over all elements.
+    """
+
+    def __init__(self, order: int, cutoff_hz: float, shape: tuple):
+        self.order, self.cutoff_hz, self.shape = int(order), float(cutoff_hz), tuple(shape)
+        self._designs: dict[float, np.ndarray] = {}
+        self._dt: float | None = None
+        self._zi: np.ndarray | None = None
+        self._y = np.zeros(self.shape)
+
+    def design(self, dt: float) -> np.ndarray:
+        """SOS coefficients for sample interval dt (cached)."""
+        key = round(float(dt), 12)
+        sos = self._designs.get(key)
+        if sos is None:
+            fs = 1.0 / dt
+            fc = min(self.cutoff_hz, NYQUIST_FRACTION * fs)
+            sos = signal.butter(self.order, fc, btype="low", fs=fs, output="sos")
+            self._designs[key] = sos
+        return sos
+
+    def effective_cutoff_hz(self, dt: float) -> float:
+        return min(self.cutoff_hz, NYQUIST_FRACTION / dt)
+
+    def reset(self, value: np.ndarray | float = 0.0) -> None:
+        """Forget the state; the next sample starts the filter at steady state ``value``."""
+        self._zi = None
+        self._y = np.broadcast_to(np.asarray(value, float), self.shape).copy()
+
+    def step(self, dt: float, x: np.ndarray) -> np.ndarray:
+        sos = self.design(dt)
+        x = np.asarray(x, float).reshape(1, -1)
+        if self._zi is None or dt != self._dt:
+            # Start (or re-start after a redesign) at the steady state of the last output: no jump.
+            self._zi = signal.sosfilt_zi(sos)[:, :, None] * self._y.reshape(1, 1, -1)
+            self._dt = dt
+        y, self._zi = signal.sosfilt(sos, x, axis=0, zi=self._zi)
+        self._y = y.reshape(self.shape)
+        return self._y
+
+
+class DirtyDerivative:
+    """y ~ dx/dt through s / (tau s + 1), Tustin-discretised at the step's dt:
+
+    y_k = 2 (x_k - x_{k-1}) / (2 tau + dt) + (2 tau - dt) / (2 tau + dt) * y_{k-1}.
+
+    The first sample (and any element flagged in ``restart``) outputs 0 and re-arms from x_k, so a
+    jump in x caused by a change of the measured edge set is not differentiated into a spike.
+    """
+
+    def __init__(self, tau: float, shape: tuple):
+        self.tau, self.shape = float(tau), tuple(shape)
+        self.reset()
+
+    def reset(self) -> None:
+        self._x: np.ndarray | None = None
+        self._y = np.zeros(self.shape)
+
+    def step(self, dt: float, x: np.ndarray, restart: np.ndarray | None = None) -> np.ndarray:
+        x = np.asarray(x, float)
+        if self._x is None:
+            self._x, self._y = x.copy(), np.zeros(self.shape)
+            return self._y.copy()
+        a = 2.0 / (2.0 * self.tau + dt)
+        b = (2.0 * self.tau - dt) / (2.0 * self.tau + dt)
+        y = a * (x - self._x) + b * self._y
+        if restart is not None:
+            y = np.where(restart, 0.0, y)
+        self._x, self._y = x.copy(), y
+        return y.copy()

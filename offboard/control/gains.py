@@ -1,0 +1,115 @@
+"""Controller gains as frozen, validated dataclasses (see docs/algorithm.md for every default).
+
+A bad value raises ``ValueError("<Class>.<field>: <what>, got <value>")``. Protection limits are
+``None`` by default: the literal law of the paper. A flying daemon sets them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+OBSERVER_INPUTS = ("applied", "filtered")
+
+
+def _check(obj, name: str, *, positive=False, nonneg=False, optional=False, integer=False) -> None:
+    val = getattr(obj, name)
+    where = f"{type(obj).__name__}.{name}"
+    if val is None:
+        if optional:
+            return
+        raise ValueError(f"{where}: required, got None")
+    if isinstance(val, bool) or not isinstance(val, (int, float)):
+        raise ValueError(f"{where}: must be a number, got {val!r}")
+    if integer and int(val) != val:
+        raise ValueError(f"{where}: must be an integer, got {val!r}")
+    if not math.isfinite(val):
+        raise ValueError(f"{where}: must be finite, got {val!r}")
+    if positive and not val > 0:
+        raise ValueError(f"{where}: must be > 0, got {val!r}")
+    if nonneg and not val >= 0:
+        raise ValueError(f"{where}: must be >= 0, got {val!r}")
+
+
+@dataclass(frozen=True)
+class BacksteppingGains:
+    """NDO + Butterworth + backstepping law (paper eqs. 6, 16, 17, 21), Case 1-3 gains.
+
+    filter_cutoff_hz: Butterworth cut-off; clamped to 0.45 / dt if it reaches Nyquist.
+    k_cross: gain of the coupling-cancelling term of eq. 21 (the paper's factor 2).
+    """
+
+    k1: float = 90.0
+    k2: float = 10.0
+    r: float = 100.0
+    m1: float = 5.0
+    m2: float = 2.0
+    m3: float = 2.0
+    m4: float = 2.0
+    k_cross: float = 2.0
+    alphadot_tau: float = 0.02
+    filter_order: int = 2
+    filter_cutoff_hz: float = 10.0
+    observer_input: str = "applied"
+    max_speed: float | None = None
+    max_accel: float | None = None
+    observer_arg_limit: float | None = None
+    observer_max_substep: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("k1", "k2", "r", "alphadot_tau", "filter_cutoff_hz", "observer_max_substep"):
+            _check(self, name, positive=True)
+        for name in ("m1", "m2", "m3", "m4", "k_cross"):
+            _check(self, name, nonneg=True)
+        _check(self, "filter_order", positive=True, integer=True)
+        if self.filter_order > 8:
+            raise ValueError(f"BacksteppingGains.filter_order: must be 1..8, got {self.filter_order!r}")
+        for name in ("max_speed", "max_accel", "observer_arg_limit"):
+            _check(self, name, positive=True, optional=True)
+        if self.observer_input not in OBSERVER_INPUTS:
+            raise ValueError(f"BacksteppingGains.observer_input: must be one of {OBSERVER_INPUTS}, "
+                             f"got {self.observer_input!r}")
+
+    @property
+    def protected(self) -> bool:
+        return any(x is not None for x in (self.max_speed, self.max_accel, self.observer_arg_limit))
+
+
+@dataclass(frozen=True)
+class PDGains:
+    """Bearing-only PD law (paper eq. 30), the paper's Case 3 gains."""
+
+    kp: float = 98.7
+    kd: float = 87.4
+    gdot_tau: float = 0.02
+    max_accel: float | None = None
+
+    def __post_init__(self) -> None:
+        _check(self, "kp", positive=True)
+        _check(self, "kd", nonneg=True)
+        _check(self, "gdot_tau", positive=True)
+        _check(self, "max_accel", positive=True, optional=True)
+
+
+@dataclass(frozen=True)
+class BearingBasedGains:
+    """Zhao-Zelazo bearing-based double-integrator law (needs relative positions)."""
+
+    kp: float = 4.0
+    kv: float = 4.0
+    max_accel: float | None = None
+
+    def __post_init__(self) -> None:
+        _check(self, "kp", positive=True)
+        _check(self, "kv", positive=True)
+        _check(self, "max_accel", positive=True, optional=True)
+
+
+def gains_from_dict(cls, values: dict, law: str = ""):
+    """Build ``cls(**values)``; an unknown key is a ValueError naming it and the known ones."""
+    known = [f.name for f in fields(cls)]
+    for key in values:
+        if key not in known:
+            what = f" for law {law!r}" if law else ""
+            raise ValueError(f"{cls.__name__}: unknown gain {key!r}{what} (known: {', '.join(known)})")
+    return cls(**values)
