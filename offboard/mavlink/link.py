@@ -130,9 +130,10 @@ class MavlinkLink:
         self._transport: asyncio.DatagramTransport | None = None
         self._serial: _SerialPort | None = None
         self._subs: list[tuple[asyncio.Queue, frozenset[str] | None]] = []
+        self._listeners: list = []
         self._closed = False
         self._stats = dict(rx=0, tx=0, rx_bytes=0, tx_bytes=0, datagrams=0, bad_crc=0, parse_errors=0,
-                           bad_signature=0, unknown=0, dropped=0, tx_unrouted=0, tx_errors=0, rx_errors=0)
+                           bad_signature=0, unknown=0, dropped=0, tx_unrouted=0, tx_errors=0, rx_errors=0, listener_errors=0)
 
     # ----- opening and closing -----
     @classmethod
@@ -232,6 +233,14 @@ class MavlinkLink:
         self._subs.append((q, frozenset(type_names) if type_names is not None else None))
         return q
 
+    def add_listener(self, fn) -> None:
+        """Call ``fn(msg)`` synchronously for every received message (state trackers, ACK
+        waiters: no task, no queue, nothing dropped). ``fn`` must be quick and must not raise."""
+        self._listeners.append(fn)
+
+    def remove_listener(self, fn) -> None:
+        self._listeners = [f for f in self._listeners if f is not fn]
+
     def unsubscribe(self, q: asyncio.Queue) -> None:
         self._subs = [(s, f) for s, f in self._subs if s is not q]
 
@@ -287,6 +296,12 @@ class MavlinkLink:
             good += 1
             self._stats["rx"] += 1
             m._rx_time = now
+            for fn in self._listeners:
+                try:
+                    fn(m)
+                except Exception:  # a broken listener must not take the link down
+                    self._stats["listener_errors"] += 1
+                    log.exception("MAVLink listener %r failed on %s", fn, name)
             for q, names in self._subs:
                 if names is not None and name not in names:
                     continue

@@ -1,0 +1,137 @@
+"""Getting a PX4 vehicle into OFFBOARD, armed and (optionally) airborne.
+
+    1. wait for the autopilot's HEARTBEAT (sysid checked)
+    2. stream setpoint_fn() at rate_hz for proof_of_life_s (PX4 wants > 1 s at >= 2 Hz)
+    3. DO_SET_MODE OFFBOARD, confirmed from HEARTBEAT (an ACK alone proves nothing)
+    4. arm if disarmed, confirmed from HEARTBEAT
+    5. if climb_to is given and the vehicle is below it: stream a climb until within tolerance
+Each step that fails logs the refusal in words and the whole sequence is retried after
+``backoff * 2**attempt`` seconds; the stream keeps running through the pause so that PX4 never
+sees a gap. The stream stops when this returns: the caller's control loop must take over
+within COM_OF_LOSS_T (1 s).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+
+from .px4 import PX4Vehicle, SysidMismatch
+from .setpoints import Setpoint, SetpointError, send_setpoint, velocity
+
+_log = logging.getLogger(__name__)
+
+
+class HandshakeError(RuntimeError):
+    """OFFBOARD could not be entered after all retries; the message names the last refusal."""
+
+
+async def _stream(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint | None], rate_hz: float,
+                  counts: dict, log: logging.Logger) -> None:
+    period = 1.0 / rate_hz
+    nxt = time.monotonic()
+    while True:
+        try:
+            sp = setpoint_fn()
+        except SetpointError as e:  # never reaches the wire; PX4 just sees a thinner stream
+            log.error("sysid %s: handshake setpoint refused: %s", vehicle.target_system, e)
+            sp = None
+        if sp is not None:
+            send_setpoint(vehicle, sp)
+            counts["sent"] += 1
+        nxt += period
+        await asyncio.sleep(max(nxt - time.monotonic(), 0.0))
+
+
+async def enter_offboard(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint | None], *,
+                         climb_to: float | None = None, proof_of_life_s: float = 1.2, rate_hz: float = 20,
+                         retries: int = 5, backoff: float = 1.0, log: logging.Logger = _log,
+                         heartbeat_timeout: float = 5.0, climb_speed: float = 1.0,
+                         climb_tolerance: float = 0.3, climb_timeout: float = 30.0,
+                         mode_timeout: float = 3.0) -> dict:
+    """Bring ``vehicle`` into OFFBOARD, armed; climb to ``climb_to`` m (height above the local
+    origin) if given. ``setpoint_fn()`` gives the setpoint to stream (None: nothing this tick).
+    Returns {"attempts", "setpoints", "seconds"}; raises HandshakeError after ``retries``."""
+    sysid = vehicle.target_system
+    t_start = time.monotonic()
+    try:
+        await vehicle.wait_heartbeat(heartbeat_timeout)
+    except (TimeoutError, SysidMismatch) as e:
+        raise HandshakeError(str(e)) from e
+    counts = {"sent": 0}
+    current = {"fn": setpoint_fn}
+    stream = asyncio.create_task(_stream(vehicle, lambda: current["fn"](), rate_hz, counts, log))
+    try:
+        for attempt in range(retries):
+            if attempt:
+                pause = backoff * 2 ** (attempt - 1)
+                log.warning("sysid %s: offboard attempt %d/%d failed: %s; retrying in %.1f s",
+                            sysid, attempt, retries, vehicle.last_error, pause)
+                await asyncio.sleep(pause)
+            vehicle.last_error = ""
+            current["fn"] = setpoint_fn
+            sent0 = counts["sent"]
+            await asyncio.sleep(proof_of_life_s)
+            if vehicle.state.mode != "OFFBOARD":
+                if counts["sent"] == sent0:
+                    log.warning("sysid %s: no setpoint streamed for %.1f s before requesting OFFBOARD",
+                                sysid, proof_of_life_s)
+                if not await vehicle.set_mode("OFFBOARD", confirm_timeout=mode_timeout):
+                    log.warning("%s", vehicle.last_error)
+                    continue
+                log.info("sysid %s: OFFBOARD confirmed from HEARTBEAT", sysid)
+            if not vehicle.state.armed:
+                if not await vehicle.arm():
+                    log.warning("%s", vehicle.last_error)
+                    continue
+                log.info("sysid %s: armed (HEARTBEAT)", sysid)
+            if climb_to is not None and not vehicle.state.altitude >= climb_to - climb_tolerance:  # NaN: unknown
+                if not await _climb(vehicle, current, climb_to, climb_speed, climb_tolerance, climb_timeout, log):
+                    continue
+            if vehicle.state.mode == "OFFBOARD" and vehicle.state.armed:
+                log.info("sysid %s: flying in OFFBOARD after %d attempt(s), %.1f s", sysid, attempt + 1,
+                         time.monotonic() - t_start)
+                return {"attempts": attempt + 1, "setpoints": counts["sent"],
+                        "seconds": time.monotonic() - t_start}
+            vehicle.last_error = (f"sysid {sysid}: lost OFFBOARD/arming during the handshake "
+                                  f"(mode {vehicle.state.mode}, armed {vehicle.state.armed})")
+        raise HandshakeError(f"sysid {sysid}: OFFBOARD not entered after {retries} attempts: "
+                             f"{vehicle.last_error}")
+    finally:
+        stream.cancel()
+        try:
+            await stream
+        except asyncio.CancelledError:
+            pass
+
+
+async def _climb(vehicle: PX4Vehicle, current: dict, climb_to: float, speed: float, tol: float,
+                 timeout: float, log: logging.Logger) -> bool:
+    """Stream a vertical climb (vz = -speed, slowing near the target) until within ``tol``."""
+    sysid = vehicle.target_system
+
+    def climb_sp() -> Setpoint:
+        err = climb_to - vehicle.state.altitude
+        if err != err:  # no LOCAL_POSITION_NED yet: climb slowly
+            return velocity((0.0, 0.0, -0.2 * speed))
+        vz = -max(min(speed, err), 0.2 * speed) if err > 0 else 0.0
+        return velocity((0.0, 0.0, vz))
+
+    current["fn"] = climb_sp
+    log.info("sysid %s: climbing to %.1f m (now %.1f m)", sysid, climb_to, vehicle.state.altitude)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        s = vehicle.state
+        if s.mode != "OFFBOARD" or not s.armed:
+            vehicle.last_error = (f"sysid {sysid}: left OFFBOARD during the climb (mode {s.mode}, "
+                                  f"armed {s.armed}; auto-disarm after COM_DISARM_PRFLT?)")
+            return False
+        if s.altitude >= climb_to - tol:
+            current["fn"] = lambda: velocity((0.0, 0.0, 0.0))
+            log.info("sysid %s: reached %.2f m", sysid, s.altitude)
+            return True
+        await asyncio.sleep(0.05)
+    vehicle.last_error = f"sysid {sysid}: climb to {climb_to} m timed out at {vehicle.state.altitude:.2f} m"
+    return False

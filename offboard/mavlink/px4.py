@@ -1,0 +1,454 @@
+"""PX4 client on top of a MavlinkLink: mode table, vehicle state from telemetry, commands, params.
+
+Everything the vehicle says is taken in by one synchronous listener on the link (no task to
+own); the coroutines below wait on futures that listener resolves. Modes are confirmed from
+HEARTBEAT, never from a COMMAND_ACK alone (PX4 ACKs an OFFBOARD request it does not take).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import os
+import struct
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from .link import MavlinkLink, rx_time, send_heartbeats  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+# PX4 main/sub modes (px4_custom_mode.h); custom_mode = main << 16 | sub << 24.
+MODES: dict[str, tuple[int, int]] = {
+    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "TAKEOFF": (4, 2), "HOLD": (4, 3),
+    "MISSION": (4, 4), "RTL": (4, 5), "LAND": (4, 6), "FOLLOW": (4, 8), "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0), "ACRO": (5, 0),
+}
+_BY_MAIN_SUB = {v: k for k, v in MODES.items()}
+SETTABLE_MODES = ("OFFBOARD", "POSCTL", "HOLD", "TAKEOFF", "RTL", "LAND")
+
+
+def custom_mode(name: str) -> int:
+    """PX4 custom_mode for a mode name, e.g. custom_mode("OFFBOARD") == 393216."""
+    try:
+        main, sub = MODES[name]
+    except KeyError:
+        raise ValueError(f"unknown PX4 mode {name!r}; known: {', '.join(MODES)}") from None
+    return main << 16 | sub << 24
+
+
+def mode_name(custom: int) -> str:
+    """Mode name from HEARTBEAT.custom_mode; unknown ones as "MODE(main/sub)"."""
+    main, sub = (custom >> 16) & 0xFF, (custom >> 24) & 0xFF
+    name = _BY_MAIN_SUB.get((main, sub))
+    if name is None and main != 4:  # sub modes only matter for AUTO (main 4), e.g. POSCTL.ORBIT
+        name = _BY_MAIN_SUB.get((main, 0))
+    return name or f"MODE({main}/{sub})"
+
+
+def result_name(result: int | None) -> str:
+    """MAV_RESULT as a name: 1 -> "TEMPORARILY_REJECTED"."""
+    if result is None:
+        return "NO_ACK"
+    e = mavlink2.enums["MAV_RESULT"].get(result)
+    return e.name.removeprefix("MAV_RESULT_") if e else f"RESULT_{result}"
+
+
+def command_name(command: int) -> str:
+    e = mavlink2.enums["MAV_CMD"].get(command)
+    return e.name.removeprefix("MAV_CMD_") if e else f"CMD_{command}"
+
+
+def landed_name(state: int) -> str:
+    e = mavlink2.enums["MAV_LANDED_STATE"].get(state)
+    return e.name.removeprefix("MAV_LANDED_STATE_") if e else f"LANDED_{state}"
+
+
+# ----- PX4 parameter encoding: INT32 travels bytewise in the float field -----
+_INT_TYPES = {mavlink2.MAV_PARAM_TYPE_UINT8: "<B", mavlink2.MAV_PARAM_TYPE_INT8: "<b",
+              mavlink2.MAV_PARAM_TYPE_UINT16: "<H", mavlink2.MAV_PARAM_TYPE_INT16: "<h",
+              mavlink2.MAV_PARAM_TYPE_UINT32: "<I", mavlink2.MAV_PARAM_TYPE_INT32: "<i"}
+
+
+def encode_param(value: float | int, int_type: bool) -> tuple[float, int]:
+    """(param_value float, param_type) as PX4 wants it."""
+    if int_type:
+        if isinstance(value, float) and not value.is_integer():
+            raise ValueError(f"integer parameter value must be whole, got {value}")
+        v = int(value)
+        if not -2**31 <= v < 2**31:
+            raise ValueError(f"INT32 parameter value out of range: {v}")
+        return struct.unpack("<f", struct.pack("<i", v))[0], mavlink2.MAV_PARAM_TYPE_INT32
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"REAL32 parameter value must be finite, got {value}")
+    return v, mavlink2.MAV_PARAM_TYPE_REAL32
+
+
+def decode_param(value: float, param_type: int) -> float | int:
+    fmt = _INT_TYPES.get(param_type)
+    if fmt is None:
+        return float(value)
+    raw = struct.pack("<f", value)
+    return struct.unpack(fmt, raw[: struct.calcsize(fmt)])[0]
+
+
+# ----- attitude history -----
+class AttitudeHistory:
+    """Ring buffer of attitude quaternions (w, x, y, z) keyed by UNIX receive time, for
+    looking up the attitude at a camera exposure time. ``at`` interpolates (normalised lerp
+    along the shorter arc, exact enough between samples 20-50 ms apart)."""
+
+    def __init__(self, capacity: int = 512) -> None:
+        self.t = np.full(capacity, np.nan)
+        self.q = np.zeros((capacity, 4))
+        self.n = 0  # samples written so far
+        self.capacity = capacity
+
+    def add(self, t: float, q) -> None:
+        i = self.n % self.capacity
+        self.t[i], self.q[i] = t, q
+        self.n += 1
+
+    def _ordered(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.n <= self.capacity:
+            return self.t[: self.n], self.q[: self.n]
+        i = self.n % self.capacity
+        return np.roll(self.t, -i), np.roll(self.q, -i, axis=0)
+
+    def at(self, t: float, max_gap: float = 0.25) -> np.ndarray | None:
+        """Quaternion at UNIX time ``t``; None if ``t`` is more than ``max_gap`` s outside the
+        buffered span or between two samples further apart than ``2 * max_gap``."""
+        ts, qs = self._ordered()
+        if len(ts) == 0 or t < ts[0] - max_gap or t > ts[-1] + max_gap:
+            return None
+        j = int(np.searchsorted(ts, t))
+        if j == 0:
+            return qs[0].copy()
+        if j >= len(ts):
+            return qs[-1].copy()
+        t0, t1 = ts[j - 1], ts[j]
+        if t1 - t0 > 2 * max_gap:
+            return None
+        q0, q1 = qs[j - 1], qs[j]
+        if np.dot(q0, q1) < 0:
+            q1 = -q1
+        s = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
+        q = (1 - s) * q0 + s * q1
+        return q / np.linalg.norm(q)
+
+
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+
+@dataclass
+class VehicleState:
+    """What the vehicle last told us. Times are UNIX receive times (``time.time()``)."""
+
+    sysid: int
+    mode: str | None = None
+    custom_mode: int = 0
+    base_mode: int = 0
+    armed: bool = False
+    system_status: int = 0
+    heartbeat_time: float = float("nan")
+    heartbeats: int = 0
+    position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # LOCAL_NED, m
+    velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # LOCAL_NED, m/s
+    position_time: float = float("nan")
+    attitude: np.ndarray = field(default_factory=lambda: np.array([np.nan] * 4))  # w, x, y, z
+    attitude_time: float = float("nan")
+    attitude_history: AttitudeHistory = field(default_factory=AttitudeHistory)
+    global_position: tuple | None = None  # (lat deg, lon deg, alt m AMSL, relative alt m)
+    global_velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # NED m/s
+    global_time: float = float("nan")
+    landed_state: int = 0  # MAV_LANDED_STATE
+    home: tuple | None = None  # (lat deg, lon deg, alt m, x, y, z local NED)
+    statustext: deque = field(default_factory=lambda: deque(maxlen=20))  # (time, severity, text)
+
+    @property
+    def landed(self) -> str:
+        return landed_name(self.landed_state)
+
+    @property
+    def altitude(self) -> float:
+        """Height above the local origin, m (−z of LOCAL_POSITION_NED)."""
+        return -float(self.position[2])
+
+    def heartbeat_age(self, now: float | None = None) -> float:
+        return (time.time() if now is None else now) - self.heartbeat_time
+
+    def update(self, msg) -> None:
+        name = msg.get_type()
+        t = rx_time(msg)
+        if name == "HEARTBEAT":
+            self.custom_mode, self.base_mode = msg.custom_mode, msg.base_mode
+            self.mode = mode_name(msg.custom_mode)
+            self.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.system_status = msg.system_status
+            self.heartbeat_time = t
+            self.heartbeats += 1
+        elif name == "LOCAL_POSITION_NED":
+            self.position = np.array([msg.x, msg.y, msg.z])
+            self.velocity = np.array([msg.vx, msg.vy, msg.vz])
+            self.position_time = t
+        elif name == "ATTITUDE_QUATERNION":
+            self.attitude = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
+            self.attitude_time = t
+            self.attitude_history.add(t, self.attitude)
+        elif name == "ATTITUDE" and not t - self.attitude_time < 0.5:
+            # only when no ATTITUDE_QUATERNION is coming (PX4 sends both)
+            self.attitude = euler_to_quaternion(msg.roll, msg.pitch, msg.yaw)
+            self.attitude_history.add(t, self.attitude)
+        elif name == "GLOBAL_POSITION_INT":
+            self.global_position = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.relative_alt * 1e-3)
+            self.global_velocity = np.array([msg.vx, msg.vy, msg.vz]) * 0.01
+            self.global_time = t
+        elif name == "EXTENDED_SYS_STATE":
+            self.landed_state = msg.landed_state
+        elif name == "HOME_POSITION":
+            self.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3, msg.x, msg.y, msg.z)
+        elif name == "STATUSTEXT":
+            self.statustext.append((t, msg.severity, msg.text))
+
+
+class SysidMismatch(RuntimeError):
+    """The autopilot on this link is not the vehicle we were told to fly."""
+
+
+class CommandTimeout(TimeoutError):
+    pass
+
+
+class ParamError(RuntimeError):
+    pass
+
+
+_AUTOPILOT_TYPES_IGNORED = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
+
+
+class PX4Vehicle:
+    """One PX4 vehicle (``target_system``) reached over ``link``."""
+
+    def __init__(self, link: MavlinkLink, target_system: int, target_component: int = 1) -> None:
+        self.link = link
+        self.target_system = target_system
+        self.target_component = target_component
+        self.state = VehicleState(sysid=target_system)
+        self.last_error: str = ""  # the last refusal, in words, for logs and HandshakeError
+        self._ack_waiters: dict[int, list[asyncio.Future]] = {}
+        self._param_waiters: dict[str, list[asyncio.Future]] = {}
+        self._hb_waiters: list[asyncio.Future] = []
+        self._other_autopilot: int | None = None
+        self._t0 = time.monotonic()
+        link.add_listener(self._on_message)
+
+    def close(self) -> None:
+        """Stop tracking this vehicle (the link stays open: its owner closes it)."""
+        self.link.remove_listener(self._on_message)
+
+    def time_boot_ms(self) -> int:
+        return int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
+
+    def heartbeat_task(self, period: float = 1.0):
+        """Coroutine sending our HEARTBEAT at 1 Hz; the owner runs it in its TaskGroup."""
+        return send_heartbeats(self.link, period)
+
+    # ----- receive side -----
+    def _on_message(self, msg) -> None:
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        name = msg.get_type()
+        if name == "HEARTBEAT" and comp == self.target_component and msg.type not in _AUTOPILOT_TYPES_IGNORED \
+                and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID and src != self.target_system:
+            self._other_autopilot = src
+            for f in self._hb_waiters:
+                if not f.done():
+                    f.set_exception(SysidMismatch(
+                        f"link {self.link.endpoint}: expected autopilot sysid {self.target_system}, "
+                        f"got HEARTBEAT from sysid {src}"))
+            return
+        if src != self.target_system:
+            return
+        if name == "HEARTBEAT" and comp != self.target_component:
+            return  # modes only from the autopilot component (as MAVSDK does)
+        self.state.update(msg)
+        if name == "HEARTBEAT":
+            for f in self._hb_waiters:
+                if not f.done():
+                    f.set_result(msg)
+        elif name == "COMMAND_ACK":
+            for f in self._ack_waiters.get(msg.command, []):
+                if not f.done():
+                    f.set_result(msg)
+        elif name == "PARAM_VALUE":
+            for f in self._param_waiters.get(msg.param_id, []):
+                if not f.done():
+                    f.set_result(msg)
+
+    async def _wait(self, table: dict | list, key, timeout: float):
+        fut = asyncio.get_running_loop().create_future()
+        lst = table if isinstance(table, list) else table.setdefault(key, [])
+        lst.append(fut)
+        try:
+            return await asyncio.wait_for(fut, timeout)
+        finally:
+            lst.remove(fut)
+
+    async def wait_heartbeat(self, timeout: float = 5.0):
+        """Wait for the autopilot's HEARTBEAT; SysidMismatch if another sysid speaks here."""
+        try:
+            return await self._wait(self._hb_waiters, None, timeout)
+        except asyncio.TimeoutError:
+            raise TimeoutError(f"link {self.link.endpoint}: no HEARTBEAT from sysid {self.target_system} "
+                               f"within {timeout:.1f} s") from None
+
+    async def wait_until(self, predicate, timeout: float) -> bool:
+        """True as soon as ``predicate(state)`` holds after a HEARTBEAT, False after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while not predicate(self.state):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            try:
+                await self._wait(self._hb_waiters, None, left)
+            except (asyncio.TimeoutError, SysidMismatch):
+                pass
+        return True
+
+    # ----- commands -----
+    def send(self, msg) -> None:
+        self.link.send(msg)
+
+    async def command_long(self, command: int, *params: float, timeout: float = 1.0, retries: int = 3,
+                           backoff: float = 1.5) -> int:
+        """Send COMMAND_LONG, return the final COMMAND_ACK result (IN_PROGRESS is waited out).
+        Retries (confirmation 0, 1, ...) with timeouts growing by ``backoff``; CommandTimeout if
+        nothing comes back."""
+        if len(params) > 7:
+            raise ValueError(f"{command_name(command)}: at most 7 params, got {len(params)}")
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        wait = timeout
+        for attempt in range(retries + 1):
+            self.send(self.link.mav.command_long_encode(self.target_system, self.target_component, command,
+                                                        min(attempt, 255), *p))
+            deadline = time.monotonic() + wait
+            try:
+                while True:
+                    ack = await self._wait(self._ack_waiters, command, max(deadline - time.monotonic(), 0))
+                    if ack.result != mavlink2.MAV_RESULT_IN_PROGRESS:
+                        return ack.result
+                    deadline = time.monotonic() + timeout  # progress: give it another timeout
+            except asyncio.TimeoutError:
+                wait *= backoff
+        raise CommandTimeout(f"sysid {self.target_system}: no COMMAND_ACK for {command_name(command)} "
+                             f"after {retries + 1} attempts")
+
+    async def _command_ok(self, what: str, command: int, *params: float, timeout: float = 1.0,
+                          retries: int = 3) -> bool:
+        try:
+            res = await self.command_long(command, *params, timeout=timeout, retries=retries)
+        except CommandTimeout as e:
+            self.last_error = str(e)
+            return False
+        if res != mavlink2.MAV_RESULT_ACCEPTED:
+            self.last_error = f"sysid {self.target_system}: {what} refused: {result_name(res)}"
+            return False
+        return True
+
+    async def set_mode(self, name: str, confirm_timeout: float = 3.0) -> bool:
+        """Request a PX4 mode and return True once HEARTBEAT shows it (never trusts the ACK alone)."""
+        if name not in SETTABLE_MODES:
+            raise ValueError(f"set_mode: {name!r} is not one of {', '.join(SETTABLE_MODES)}")
+        if self.state.mode == name:
+            return True
+        main, sub = MODES[name]
+        if not await self._command_ok(f"DO_SET_MODE {name}", mavlink2.MAV_CMD_DO_SET_MODE,
+                                      mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub):
+            return False
+        if await self.wait_until(lambda s: s.mode == name, confirm_timeout):
+            return True
+        hint = " no setpoint stream?" if name == "OFFBOARD" else ""
+        self.last_error = (f"sysid {self.target_system}: mode {name} not entered although ACKed "
+                           f"(still {self.state.mode} after {confirm_timeout:.1f} s):{hint}")
+        return False
+
+    async def _arm_disarm(self, arm: bool, force: bool, confirm_timeout: float) -> bool:
+        what = "ARM" if arm else "DISARM"
+        if self.state.armed == arm and self.state.heartbeats:
+            return True
+        if not await self._command_ok(what, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
+                                      21196.0 if force else 0.0):
+            return False
+        if await self.wait_until(lambda s: s.armed == arm, confirm_timeout):
+            return True
+        self.last_error = f"sysid {self.target_system}: {what} ACKed but HEARTBEAT still says armed={not arm}"
+        return False
+
+    async def arm(self, force: bool = False, confirm_timeout: float = 2.0) -> bool:
+        return await self._arm_disarm(True, force, confirm_timeout)
+
+    async def disarm(self, force: bool = False, confirm_timeout: float = 2.0) -> bool:
+        return await self._arm_disarm(False, force, confirm_timeout)
+
+    async def land(self, confirm_timeout: float = 3.0) -> bool:
+        """MAV_CMD_NAV_LAND here (accepted in OFFBOARD): True once HEARTBEAT shows LAND."""
+        if not await self._command_ok("NAV_LAND", mavlink2.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan,
+                                      math.nan, math.nan, math.nan):
+            return False
+        return await self.wait_until(lambda s: s.mode == "LAND" or not s.armed, confirm_timeout)
+
+    async def request_message_interval(self, msg_id: int, hz: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL; hz <= 0 stops the stream. Returns the ACK result."""
+        interval = -1.0 if hz <= 0 else 1e6 / hz
+        return await self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
+
+    # ----- parameters -----
+    @staticmethod
+    def _param_id(name: str) -> bytes:
+        b = name.encode("ascii")
+        if not 0 < len(b) <= 16:
+            raise ValueError(f"parameter name {name!r} must be 1..16 ASCII characters")
+        return b
+
+    async def get_param(self, name: str, timeout: float = 1.0, retries: int = 3) -> float | int:
+        pid = self._param_id(name)
+        for _ in range(retries + 1):
+            self.send(self.link.mav.param_request_read_encode(self.target_system, self.target_component, pid, -1))
+            try:
+                msg = await self._wait(self._param_waiters, name, timeout)
+                return decode_param(msg.param_value, msg.param_type)
+            except asyncio.TimeoutError:
+                continue
+        raise ParamError(f"sysid {self.target_system}: no PARAM_VALUE for {name} after {retries + 1} requests")
+
+    async def set_param(self, name: str, value: float | int, int_type: bool = False, timeout: float = 1.0,
+                        retries: int = 3) -> float | int:
+        """PARAM_SET and wait for the echo; returns the value the vehicle now holds.
+        ParamError if the echo differs (refused) or never comes."""
+        pid = self._param_id(name)
+        wire, ptype = encode_param(value, int_type)
+        want = decode_param(wire, ptype) if int_type else struct.unpack("<f", struct.pack("<f", wire))[0]
+        for _ in range(retries + 1):
+            self.send(self.link.mav.param_set_encode(self.target_system, self.target_component, pid, wire, ptype))
+            try:
+                msg = await self._wait(self._param_waiters, name, timeout)
+            except asyncio.TimeoutError:
+                continue
+            got = decode_param(msg.param_value, msg.param_type)
+            if got != want:
+                raise ParamError(f"sysid {self.target_system}: {name} = {want} not taken, vehicle holds {got}")
+            return got
+        raise ParamError(f"sysid {self.target_system}: no PARAM_VALUE echo for {name} after {retries + 1} sets")

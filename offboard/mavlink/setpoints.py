@@ -1,0 +1,215 @@
+"""SET_POSITION_TARGET_LOCAL_NED setpoints with PX4's type masks, and the fresh-only sender.
+
+A setpoint is checked finite when built and again when encoded: a NaN never reaches the wire.
+``SetpointSender`` sends each fresh setpoint once and never repeats an old one; when the
+controller stops producing (``stall_timeout``) it latches ``stalled`` and sends nothing more, so
+PX4's own offboard-loss failsafe (COM_OF_LOSS_T, COM_OBL_RC_ACT) decides what the vehicle does.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+# type_mask ignore bits
+IGNORE_X, IGNORE_Y, IGNORE_Z = 1, 2, 4
+IGNORE_VX, IGNORE_VY, IGNORE_VZ = 8, 16, 32
+IGNORE_AX, IGNORE_AY, IGNORE_AZ = 64, 128, 256
+FORCE = 512
+IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
+_POS, _VEL, _ACC = 7, 56, 448
+
+MASKS = {  # (kind, yaw usage) -> type_mask; the PX4 facts table plus the position variants
+    ("velocity", "yaw"): _POS | _ACC | IGNORE_YAW_RATE,  # 2503
+    ("velocity", "yaw_rate"): _POS | _ACC | IGNORE_YAW,  # 1479
+    ("velocity", None): _POS | _ACC | IGNORE_YAW | IGNORE_YAW_RATE,  # 3527
+    ("acceleration", "yaw_rate"): _POS | _VEL | IGNORE_YAW,  # 1087
+    ("acceleration", "yaw"): _POS | _VEL | IGNORE_YAW_RATE,  # 2111
+    ("acceleration", None): _POS | _VEL | IGNORE_YAW | IGNORE_YAW_RATE,  # 3135
+    ("position", "yaw"): _VEL | _ACC | IGNORE_YAW_RATE,  # 2552
+    ("position", None): _VEL | _ACC | IGNORE_YAW | IGNORE_YAW_RATE,  # 3576
+    ("position_velocity", "yaw"): _ACC | IGNORE_YAW_RATE,  # 2496
+    ("position_velocity", None): _ACC | IGNORE_YAW | IGNORE_YAW_RATE,  # 3520
+}
+FRAMES = {"local_ned": mavlink2.MAV_FRAME_LOCAL_NED, "body_ned": mavlink2.MAV_FRAME_BODY_NED}
+
+
+class SetpointError(ValueError):
+    """A setpoint that must not be sent (non-finite value, bad frame or combination)."""
+
+
+def _vec3(name: str, v) -> tuple[float, float, float]:
+    try:
+        x = tuple(float(c) for c in v)
+    except TypeError:
+        raise SetpointError(f"setpoint {name}: expected 3 numbers, got {v!r}") from None
+    if len(x) != 3:
+        raise SetpointError(f"setpoint {name}: expected 3 components, got {len(x)}")
+    if not all(math.isfinite(c) for c in x):
+        raise SetpointError(f"setpoint {name}: non-finite value {x}")
+    return x
+
+
+def _scalar(name: str, v) -> float | None:
+    if v is None:
+        return None
+    x = float(v)
+    if not math.isfinite(x):
+        raise SetpointError(f"setpoint {name}: non-finite value {x}")
+    return x
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """One SET_POSITION_TARGET_LOCAL_NED. Vectors in NED (m, m/s, m/s^2), yaw rad, yaw_rate rad/s.
+    Build with ``velocity``/``acceleration``/``position``/``position_velocity``."""
+
+    kind: str  # "velocity" | "acceleration" | "position" | "position_velocity"
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    acceleration: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw: float | None = None
+    yaw_rate: float | None = None
+    frame: str = "local_ned"
+
+    def __post_init__(self) -> None:
+        self.check()
+
+    def check(self) -> None:
+        """Raise SetpointError unless every value is finite and the combination exists."""
+        for name in ("position", "velocity", "acceleration"):
+            _vec3(name, getattr(self, name))
+        _scalar("yaw", self.yaw)
+        _scalar("yaw_rate", self.yaw_rate)
+        if self.yaw is not None and self.yaw_rate is not None:
+            raise SetpointError("setpoint: give yaw or yaw_rate, not both")
+        if (self.kind, self.yaw_usage) not in MASKS:
+            raise SetpointError(f"setpoint: no PX4 mask for {self.kind} with {self.yaw_usage}")
+        if self.frame not in FRAMES:
+            raise SetpointError(f"setpoint frame {self.frame!r}: PX4 takes only {', '.join(FRAMES)}")
+
+    @property
+    def yaw_usage(self) -> str | None:
+        return "yaw" if self.yaw is not None else "yaw_rate" if self.yaw_rate is not None else None
+
+    @property
+    def type_mask(self) -> int:
+        return MASKS[(self.kind, self.yaw_usage)]
+
+    def encode(self, mav: mavlink2.MAVLink, target_system: int, target_component: int = 1,
+               time_boot_ms: int = 0) -> mavlink2.MAVLink_set_position_target_local_ned_message:
+        self.check()  # again: a frozen dataclass can still be built around __post_init__
+        return mav.set_position_target_local_ned_encode(
+            time_boot_ms & 0xFFFFFFFF, target_system, target_component, FRAMES[self.frame], self.type_mask,
+            *self.position, *self.velocity, *self.acceleration, self.yaw or 0.0, self.yaw_rate or 0.0)
+
+
+def velocity(v, yaw: float | None = None, yaw_rate: float | None = None, frame: str = "local_ned") -> Setpoint:
+    """Velocity setpoint (m/s): mask 2503 with yaw, 1479 with yaw rate, 3527 with neither."""
+    return Setpoint("velocity", velocity=_vec3("velocity", v), yaw=yaw, yaw_rate=yaw_rate, frame=frame)
+
+
+def acceleration(a, yaw: float | None = None, yaw_rate: float | None = None,
+                 frame: str = "local_ned") -> Setpoint:
+    """Acceleration setpoint (m/s^2): mask 2111 with yaw, 1087 with yaw rate, 3135 with neither."""
+    return Setpoint("acceleration", acceleration=_vec3("acceleration", a), yaw=yaw, yaw_rate=yaw_rate,
+                    frame=frame)
+
+
+def position(p, yaw: float | None = None) -> Setpoint:
+    """Position setpoint (m, LOCAL_NED): mask 2552 with yaw, 3576 without."""
+    return Setpoint("position", position=_vec3("position", p), yaw=yaw)
+
+
+def position_velocity(p, v, yaw: float | None = None) -> Setpoint:
+    """Position with velocity feed-forward: mask 2496 with yaw, 3520 without."""
+    return Setpoint("position_velocity", position=_vec3("position", p), velocity=_vec3("velocity", v), yaw=yaw)
+
+
+def send_setpoint(vehicle, sp: Setpoint) -> None:
+    """Encode ``sp`` for ``vehicle`` (a PX4Vehicle) and send it once."""
+    vehicle.send(sp.encode(vehicle.link.mav, vehicle.target_system, vehicle.target_component,
+                           vehicle.time_boot_ms()))
+
+
+class SetpointSender:
+    """Streams fresh setpoints to one vehicle; stops for good when the controller stalls.
+
+    ``send(sp, now)``: ``now`` is when the controller computed ``sp`` (``clock`` seconds,
+    monotonic by default). Sent immediately if it is newer than the last one sent and not older
+    than ``stall_timeout``; never re-sent. ``watch()`` (a task) flags ``stalled`` once no fresh
+    setpoint came for ``stall_timeout`` and then every later ``send`` is refused until
+    ``reset()``: the stream stops, and PX4 leaves OFFBOARD by its own failsafe ~1 s later.
+    """
+
+    def __init__(self, vehicle, stall_timeout: float = 0.3, clock=time.monotonic) -> None:
+        if not stall_timeout > 0:
+            raise ValueError(f"SetpointSender: stall_timeout must be > 0, got {stall_timeout}")
+        self.vehicle = vehicle
+        self.stall_timeout = stall_timeout
+        self.clock = clock
+        self.last_time: float | None = None  # `now` of the last setpoint sent
+        self.last: Setpoint | None = None
+        self.stalled = False
+        self.stopped = False
+        self.stalled_event = asyncio.Event()
+        self.counts = dict(sent=0, stale=0, refused=0, invalid=0)
+
+    def send(self, sp: Setpoint, now: float | None = None) -> bool:
+        """Send ``sp`` now if fresh; False (and nothing sent) otherwise. SetpointError if invalid."""
+        t = self.clock() if now is None else now
+        if self.stalled or self.stopped:
+            self.counts["refused"] += 1
+            return False
+        if (self.last_time is not None and t <= self.last_time) or self.clock() - t > self.stall_timeout:
+            self.counts["stale"] += 1
+            return False
+        try:
+            sp.check()
+        except SetpointError:
+            self.counts["invalid"] += 1
+            raise
+        send_setpoint(self.vehicle, sp)
+        self.last, self.last_time = sp, t
+        self.counts["sent"] += 1
+        return True
+
+    def send_velocity(self, v, yaw: float | None = None, now: float | None = None) -> bool:
+        """Same interface as the MAVSDK backend's ``send_velocity``."""
+        return self.send(velocity(v, yaw=yaw), now)
+
+    async def watch(self) -> bool:
+        """Run until the stream stalls (returns True) or ``stop()`` (returns False)."""
+        period = self.stall_timeout / 5
+        while not self.stopped:
+            now = self.clock()
+            if self.last_time is not None and now - self.last_time > self.stall_timeout:
+                self.stalled = True
+                self.stalled_event.set()
+                log.warning("sysid %s: no fresh setpoint for %.2f s (> %.2f s): stopped streaming, "
+                            "PX4 offboard-loss failsafe takes over", self.vehicle.target_system,
+                            now - self.last_time, self.stall_timeout)
+                return True
+            await asyncio.sleep(period)
+        return False
+
+    def reset(self) -> None:
+        """Clear a stall (for a new offboard entry); the next fresh setpoint is sent again."""
+        self.stalled = False
+        self.stalled_event.clear()
+        self.last_time = None
+
+    def stop(self) -> None:
+        """Send nothing more; ``watch()`` returns."""
+        self.stopped = True
+        self.stalled_event.set()
