@@ -1,0 +1,271 @@
+"""The safety envelope: every setpoint passes through here before it reaches the autopilot.
+
+Pure numpy, no I/O. Two parts:
+
+- ``Envelope.apply(setpoint, position, velocity) -> (setpoint, reasons)``: saturation (vector norm
+  and a separate vertical limit, for velocity and acceleration), the geofence box and the
+  non-finite guard. It never returns a setpoint with a non-finite number in it.
+- ``Supervisor``: the daemon's flight-state machine for the failure paths (bearing loss, too few
+  neighbours, link loss, geofence). It turns observations into a ``Mode`` and reports each
+  transition once with its reason; the daemon logs it and acts.
+
+Frames: everything is local NED (metres, m/s, m/s^2), the MAVLink layer's frame.
+
+Geofence (a box ``lo <= p <= hi`` in local NED):
+- inside the box, the component of a velocity setpoint that points out of the box is scaled down
+  linearly over the last ``margin`` metres and is zero on the wall (so the vehicle slides along a
+  wall and never pushes through it); an acceleration setpoint in that band has its outward
+  component replaced by a brake ``-brake_gain * v_out``;
+- outside the box, whatever the law wanted is replaced by a velocity setpoint back towards the
+  nearest point of the box shrunk by ``margin`` (speed ``return_speed``, still saturated);
+- a position setpoint is clipped into the box.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+KINDS = ("velocity", "acceleration", "position", "position_velocity")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Saturation limits. Speeds in m/s, accelerations in m/s^2; vertical = |z| component."""
+
+    max_speed: float = 3.0
+    max_accel: float = 3.0
+    max_vertical_speed: float = 1.5
+    max_vertical_accel: float = 2.0
+
+
+@dataclass(frozen=True)
+class Geofence:
+    """Axis-aligned box in local NED: ``min``/``max`` (3,) metres (z is down: altitude -z)."""
+
+    min: tuple[float, float, float] = (-100.0, -100.0, -50.0)
+    max: tuple[float, float, float] = (100.0, 100.0, 0.0)
+    margin: float = 1.0  # slow-down band inside the walls, m
+    return_speed: float = 1.0  # m/s back towards the box when outside
+    brake_gain: float = 1.0  # 1/s, acceleration setpoints in the band
+
+    def lo(self) -> np.ndarray:
+        return np.asarray(self.min, float)
+
+    def hi(self) -> np.ndarray:
+        return np.asarray(self.max, float)
+
+    def contains(self, p) -> bool:
+        p = np.asarray(p, float)
+        return bool(np.all(np.isfinite(p)) and np.all(p >= self.lo()) and np.all(p <= self.hi()))
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """One setpoint to send: ``kind`` in KINDS; vectors (3,) local NED or None where unused."""
+
+    kind: str
+    position: np.ndarray | None = None
+    velocity: np.ndarray | None = None
+    acceleration: np.ndarray | None = None
+
+    @staticmethod
+    def vel(v) -> "Setpoint":
+        return Setpoint("velocity", velocity=np.asarray(v, float).reshape(3))
+
+    @staticmethod
+    def acc(a) -> "Setpoint":
+        return Setpoint("acceleration", acceleration=np.asarray(a, float).reshape(3))
+
+    @staticmethod
+    def pos(p) -> "Setpoint":
+        return Setpoint("position", position=np.asarray(p, float).reshape(3))
+
+    def vector(self) -> np.ndarray:
+        """The setpoint's main vector (what the log records)."""
+        if self.kind == "velocity":
+            return self.velocity
+        if self.kind == "acceleration":
+            return self.acceleration
+        return self.position
+
+    def finite(self) -> bool:
+        vs = [x for x in (self.position, self.velocity, self.acceleration) if x is not None]
+        return bool(vs) and all(np.asarray(x).shape == (3,) and np.all(np.isfinite(x)) for x in vs)
+
+
+def saturate(x: np.ndarray, max_norm: float, max_vertical: float) -> np.ndarray:
+    """Clip the vertical component to +-max_vertical, then scale the vector to norm <= max_norm
+    (direction kept). x (3,) finite -> (3,)."""
+    y = np.array(x, float)
+    y[2] = min(max(y[2], -max_vertical), max_vertical)
+    n = float(np.linalg.norm(y))
+    if n > max_norm:
+        y *= max_norm / n
+    return y
+
+
+@dataclass(frozen=True)
+class Envelope:
+    limits: Limits = field(default_factory=Limits)
+    fence: Geofence = field(default_factory=Geofence)
+
+    def hold(self, position) -> Setpoint:
+        """The defined fallback: a position setpoint at ``position`` (clipped into the fence), or
+        zero velocity when the position itself is unknown/non-finite."""
+        p = np.asarray(position, float) if position is not None else None
+        if p is None or p.shape != (3,) or not np.all(np.isfinite(p)):
+            return Setpoint.vel(np.zeros(3))
+        return Setpoint.pos(np.clip(p, self.fence.lo(), self.fence.hi()))
+
+    def apply(self, sp: Setpoint, position, velocity, hold_position=None) -> tuple[Setpoint, list[str]]:
+        """The safe version of ``sp`` given the current ``position``/``velocity`` (3,) NED.
+
+        Returns (setpoint, reasons): reasons names every rule that changed something
+        ("non-finite", "speed", "accel", "fence-band", "outside-fence"). Non-finite input (in the
+        setpoint) gives ``hold(hold_position or position)``.
+        """
+        reasons: list[str] = []
+        p = np.asarray(position, float) if position is not None else np.full(3, np.nan)
+        v = np.asarray(velocity, float) if velocity is not None else np.full(3, np.nan)
+        if sp.kind not in KINDS or not sp.finite():
+            reasons.append("non-finite")
+            sp = self.hold(hold_position if hold_position is not None else p)
+        L, F = self.limits, self.fence
+        lo, hi = F.lo(), F.hi()
+        p_ok = p.shape == (3,) and bool(np.all(np.isfinite(p)))
+        if p_ok and not F.contains(p) and sp.kind != "position":
+            target = np.clip(p, lo + F.margin, np.maximum(hi - F.margin, lo + F.margin))
+            d = target - p
+            n = float(np.linalg.norm(d))
+            sp = Setpoint.vel(d / n * F.return_speed if n > 1e-9 else np.zeros(3))
+            reasons.append("outside-fence")
+        elif p_ok and sp.kind in ("velocity", "position_velocity", "acceleration"):
+            # distance to each wall: outward directions are +axis near hi, -axis near lo
+            room_hi, room_lo = hi - p, p - lo
+            scale_hi = np.clip(room_hi / F.margin, 0.0, 1.0) if F.margin > 0 else (room_hi > 0).astype(float)
+            scale_lo = np.clip(room_lo / F.margin, 0.0, 1.0) if F.margin > 0 else (room_lo > 0).astype(float)
+            if sp.kind == "acceleration":
+                a = sp.acceleration.copy()
+                v_ok = v.shape == (3,) and bool(np.all(np.isfinite(v)))
+                vv = v if v_ok else np.zeros(3)
+                out_hi = (scale_hi < 1.0) & (a > 0)
+                out_lo = (scale_lo < 1.0) & (a < 0)
+                if np.any(out_hi | out_lo):
+                    a[out_hi] = -F.brake_gain * np.maximum(vv[out_hi], 0.0)
+                    a[out_lo] = -F.brake_gain * np.minimum(vv[out_lo], 0.0)
+                    sp = replace(sp, acceleration=a)
+                    reasons.append("fence-band")
+            else:
+                w = sp.velocity.copy()
+                new = np.where(w > 0, w * scale_hi, w * scale_lo)
+                if not np.allclose(new, w):
+                    reasons.append("fence-band")
+                    sp = replace(sp, velocity=new)
+        if sp.position is not None:
+            clipped = np.clip(sp.position, lo, hi)
+            if not np.array_equal(clipped, sp.position):
+                reasons.append("outside-fence")
+                sp = replace(sp, position=clipped)
+        if sp.velocity is not None:
+            s = saturate(sp.velocity, L.max_speed, L.max_vertical_speed)
+            if not np.allclose(s, sp.velocity):
+                reasons.append("speed")
+            sp = replace(sp, velocity=s)
+        if sp.acceleration is not None:
+            s = saturate(sp.acceleration, L.max_accel, L.max_vertical_accel)
+            if not np.allclose(s, sp.acceleration):
+                reasons.append("accel")
+            sp = replace(sp, acceleration=s)
+        if not sp.finite():  # cannot happen with finite limits; belt and braces
+            reasons.append("non-finite")
+            sp = Setpoint.vel(np.zeros(3))
+        return sp, reasons
+
+
+# ---------------------------------------------------------------- supervisor
+
+
+class Mode(str, enum.Enum):
+    """What the daemon does this tick (the ``state`` column of the flight log)."""
+
+    CONNECTING = "connecting"  # waiting for the autopilot's HEARTBEAT
+    HANDSHAKE = "handshake"  # streaming, OFFBOARD, arm, climb
+    WAIT_START = "wait_start"  # in the air, holding until the mission start time
+    FLYING = "flying"  # leader reference / follower control law
+    HOLD_BEARINGS = "hold_bearings"  # bearing loss or too few neighbours: position hold
+    LINK_LOST = "link_lost"  # no HEARTBEAT: not streaming, waiting for the vehicle
+    STOPPING = "stopping"  # on-stop action (HOLD/LAND) in progress
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True)
+class Transition:
+    t: float
+    old: Mode
+    new: Mode
+    reason: str
+
+
+@dataclass
+class Supervisor:
+    """Failure-path state machine (pure; the daemon feeds it and acts on ``mode``).
+
+    ``bearing_loss_s``: a follower whose valid neighbour bearings have been fewer than
+    ``min_neighbours`` for this long holds position; it resumes once enough are back.
+    ``link_loss_s``: no HEARTBEAT for this long -> LINK_LOST (stop streaming).
+    """
+
+    bearing_loss_s: float
+    link_loss_s: float
+    min_neighbours: int = 1
+    mode: Mode = Mode.CONNECTING
+    transitions: list[Transition] = field(default_factory=list)
+    _short_since: float | None = None
+
+    def to(self, now: float, new: Mode, reason: str) -> Transition | None:
+        if new == self.mode:
+            return None
+        tr = Transition(now, self.mode, new, reason)
+        self.mode = new
+        self.transitions.append(tr)
+        return tr
+
+    def link(self, now: float, heartbeat_age: float) -> Transition | None:
+        """Call every tick in every flying mode; returns the transition to LINK_LOST if any."""
+        if self.mode in (Mode.CONNECTING, Mode.LINK_LOST, Mode.STOPPING, Mode.STOPPED):
+            return None
+        if not (heartbeat_age <= self.link_loss_s):  # also catches NaN
+            return self.to(now, Mode.LINK_LOST, f"no HEARTBEAT for {heartbeat_age:.1f} s (> {self.link_loss_s:g} s)")
+        return None
+
+    def bearings(self, now: float, n_valid: int, needed: bool = True) -> Transition | None:
+        """Follower bearing check between FLYING and HOLD_BEARINGS (leaders pass needed=False)."""
+        if self.mode not in (Mode.FLYING, Mode.HOLD_BEARINGS):
+            self._short_since = None
+            return None
+        if not needed or n_valid >= self.min_neighbours:
+            self._short_since = None
+            if self.mode == Mode.HOLD_BEARINGS:
+                return self.to(now, Mode.FLYING, f"{n_valid} valid neighbour bearings again (>= {self.min_neighbours})")
+            return None
+        if self._short_since is None:
+            self._short_since = now
+        if self.mode == Mode.FLYING and now - self._short_since >= self.bearing_loss_s:
+            what = "bearing loss: no valid neighbour bearing" if n_valid == 0 else (
+                f"formation cannot be flown: {n_valid} valid neighbour bearings < min_neighbours {self.min_neighbours}")
+            return self.to(now, Mode.HOLD_BEARINGS, f"{what} for {now - self._short_since:.2f} s")
+        return None
+
+
+def finite_or(x, fallback) -> np.ndarray:
+    """x as a float array if all finite, else ``fallback``."""
+    a = np.asarray(x, float)
+    return a if np.all(np.isfinite(a)) else np.asarray(fallback, float)
+
+
+def isfinite_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
