@@ -14,6 +14,7 @@ SUBCOMMANDS = {
     "run": ("offboard.daemon_cli", "run the per-drone formation daemon from a config"),
     "plot": ("offboard.plot", "plot flight logs"),
     "demo": ("offboard.demo", "fly a formation in the built-in simulator, one daemon per drone"),
+    "camera": ("offboard.bearings.virtual_camera", "SITL virtual camera: bearings from GCS telemetry"),
 }
 
 

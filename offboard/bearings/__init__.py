@@ -1,6 +1,22 @@
-"""Bearing measurements: the type, the wire format and the sources that produce them."""
+"""Bearing measurements: the type, the wire format, the camera model, the per-observer book and
+the sources that produce them (docs/bearings.md). ``SitlVirtualCamera`` (pymavlink) loads lazily."""
 
+from .attitude import AttitudeHistory
+from .book import DROP_REASONS, BearingBook, BearingSnapshot, IngestReport
+from .camera_model import CameraFrame, CameraModel, CameraParams
 from .measurement import BearingMeasurement
-from .wire import WireError, decode, encode
+from .sources import BearingSource, UdpBearingSource
+from .wire import WireError, WireFrame, decode, decode_frame, encode, encode_measurements
 
-__all__ = ["BearingMeasurement", "WireError", "decode", "encode"]
+__all__ = ["AttitudeHistory", "BearingBook", "BearingMeasurement", "BearingSnapshot", "BearingSource",
+           "CameraFrame", "CameraModel", "CameraParams", "DROP_REASONS", "GeoReference", "IngestReport",
+           "SitlVirtualCamera", "UdpBearingSource", "WireError", "WireFrame", "decode", "decode_frame",
+           "encode", "encode_measurements"]
+
+
+def __getattr__(name: str):
+    if name in ("SitlVirtualCamera", "GeoReference"):
+        from . import virtual_camera
+
+        return getattr(virtual_camera, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -68,16 +69,39 @@ def encode_measurements(ms: list[BearingMeasurement]) -> bytes:
 def _num(x, what: str) -> float:
     if isinstance(x, bool) or not isinstance(x, (int, float)):
         raise WireError(f"{what}: must be a number, got {x!r}")
-    return float(x)
+    try:
+        return float(x)
+    except OverflowError:  # a JSON integer beyond float range
+        raise WireError(f"{what}: number out of range") from None
 
 
 def decode(data: bytes) -> list[BearingMeasurement]:
     """Parse one datagram. Raises WireError for malformed messages; values are NOT validated
     here beyond types (a NaN or non-unit vector is returned and rejected by ``problem()``)."""
+    return decode_frame(data).measurements
+
+
+@dataclass(frozen=True)
+class WireFrame:
+    """A decoded datagram: the observer (``vehicle``), message time, frame and measurements
+    (which may be empty: a camera frame in which nothing was seen)."""
+
+    vehicle: int
+    t: float
+    frame: str
+    measurements: list
+
+
+def decode_frame(data: bytes) -> WireFrame:
+    """Like ``decode`` but keeps the message header, so an empty frame still names its observer."""
+    if len(data) > MAX_DATAGRAM:
+        raise WireError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
     try:
         msg = json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise WireError(f"not UTF-8 JSON: {exc}") from None
+    except RecursionError:  # e.g. "[[[[...": nesting deeper than the parser's stack
+        raise WireError("not UTF-8 JSON: nested too deeply") from None
     if not isinstance(msg, dict) or msg.get("type") != "bearings":
         raise WireError("type: must be \"bearings\"")
     if msg.get("v") != VERSION:
@@ -108,10 +132,10 @@ def decode(data: bytes) -> list[BearingMeasurement]:
         if "cov" in it:
             try:
                 cov = np.array(it["cov"], dtype=float)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise WireError(f"bearings[{k}].cov: must be a 2x2 list of numbers") from None
             if cov.shape != (2, 2):
                 raise WireError(f"bearings[{k}].cov: must be 2x2")
         ts = _num(it["t"], f"bearings[{k}].t") if "t" in it else t
         out.append(BearingMeasurement(vehicle, nid, vec, frame, ts, sigma, cov, bool(it.get("predicted", False))))
-    return out
+    return WireFrame(vehicle, t, frame, out)
