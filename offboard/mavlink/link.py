@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import errno
+import hashlib
 import logging
 import os
 import time
@@ -34,6 +35,29 @@ def signing_timestamp(now: float | None = None) -> int:
 def rx_time(msg) -> float:
     """UNIX time at which the link received ``msg`` (set on every received message)."""
     return getattr(msg, "_rx_time", float("nan"))
+
+
+class _MAVLink(mavlink2.MAVLink):
+    """pymavlink's codec with one fix: the signature is checked *before* the stream timestamp is
+    advanced. pymavlink records the timestamp first, so one forged frame with a future timestamp
+    (wrong key) made every genuine frame after it look like a replay."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        h = hashlib.sha256(self.signing.secret_key)
+        h.update(msgbuf[:-6])
+        if h.digest()[:6] != msgbuf[-6:]:
+            return False
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        key = (msgbuf[-13], srcSystem, srcComponent)
+        last = self.signing.stream_timestamps.get(key)
+        if last is not None and timestamp <= last:
+            return False  # replay
+        if last is None and timestamp + 6000 * 1000 < self.signing.timestamp:
+            return False  # a new stream more than a minute behind us
+        self.signing.stream_timestamps[key] = timestamp
+        self.signing.timestamp = max(self.signing.timestamp, timestamp)
+        return True
 
 
 class LinkClosed(ConnectionError):
@@ -146,7 +170,7 @@ class MavlinkLink:
         for name, v in (("source_system", source_system), ("source_component", source_component)):
             if not 1 <= int(v) <= 255:
                 raise ValueError(f"MavlinkLink: {name} must be 1..255, got {v}")
-        mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        mav = _MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         mav.robust_parsing = True  # bad bytes come back as BAD_DATA messages instead of exceptions
         if signing_key is not None:
             setup_signing(mav, signing_key, link_id=link_id, accept_unsigned=accept_unsigned)
