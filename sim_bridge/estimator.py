@@ -1,0 +1,222 @@
+"""What PX4 reports is its EKF estimate, not the truth; and its loop answers a setpoint late.
+
+``EstimateModel``: per vehicle a slowly varying (first-order Gauss-Markov) position and velocity
+bias plus white noise per telemetry sample, sized from docs/simulator.md ("Estimate-error and
+delay model"; PX4 SITL: position 0.3-0.5 m off on average, up to ~1.2 m mostly in height, velocity
+0.2-0.3 m/s). The physics flies the biased estimate (``Fleet(estimator=...)``), telemetry reports
+``estimate(pos, vel)``.
+
+``DelayLine``: a pure transport delay between a received setpoint and ``Fleet.command``, separate
+for the horizontal (x, y, yaw) and vertical (z) parts. Pure numpy/Python, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bridge.physics import Setpoint, SetpointKind, as_kind
+
+
+def _check_nonneg(obj, names) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"{type(obj).__name__}.{name}: must be a finite number >= 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class EstimateParams:
+    """Estimate error model. Stationary standard deviations are per axis.
+
+    Horizontal position bias std ``pos_bias_sigma_m``; vertical = ``height_extra`` times that.
+    Biases are Gauss-Markov with correlation times ``pos_bias_tau_s`` / ``vel_bias_tau_s``; the
+    white noise is drawn per ``estimate`` call (one telemetry sample)."""
+
+    enabled: bool = True
+    pos_bias_sigma_m: float = 0.15
+    height_extra: float = 3.0
+    pos_bias_tau_s: float = 30.0
+    vel_bias_sigma: float = 0.12
+    vel_bias_tau_s: float = 20.0
+    pos_noise_m: float = 0.03
+    vel_noise: float = 0.05
+
+    def __post_init__(self) -> None:
+        _check_nonneg(self, ("pos_bias_sigma_m", "height_extra", "pos_bias_tau_s", "vel_bias_sigma",
+                             "vel_bias_tau_s", "pos_noise_m", "vel_noise"))
+        if self.pos_bias_tau_s <= 0 or self.vel_bias_tau_s <= 0:
+            raise ValueError("EstimateParams: pos_bias_tau_s and vel_bias_tau_s must be > 0")
+
+    @classmethod
+    def off(cls) -> "EstimateParams":
+        return cls(enabled=False)
+
+
+class EstimateModel:
+    """Estimate errors of ``n`` vehicles. ``update(dt)`` advances the biases (``Fleet.step`` does
+    this when the model is attached to a Fleet); ``estimate(pos, vel)`` adds bias and noise."""
+
+    def __init__(self, n: int, params: EstimateParams | None = None, rng: np.random.Generator | None = None):
+        self.n = int(n)
+        self.params = params or EstimateParams()
+        self.rng = rng or np.random.default_rng()
+        P = self.params
+        self._pos_sigma = np.array([P.pos_bias_sigma_m, P.pos_bias_sigma_m, P.pos_bias_sigma_m * P.height_extra])
+        self._vel_sigma = np.full(3, P.vel_bias_sigma)
+        if P.enabled:  # start in the stationary distribution, so statistics hold from t = 0
+            self.pos_bias = self._pos_sigma * self.rng.standard_normal((self.n, 3))
+            self.vel_bias = self._vel_sigma * self.rng.standard_normal((self.n, 3))
+        else:
+            self.pos_bias = np.zeros((self.n, 3))
+            self.vel_bias = np.zeros((self.n, 3))
+
+    @property
+    def enabled(self) -> bool:
+        return self.params.enabled
+
+    def update(self, dt: float) -> None:
+        if not self.params.enabled or dt <= 0:
+            return
+        P = self.params
+        for b, sigma, tau in ((self.pos_bias, self._pos_sigma, P.pos_bias_tau_s),
+                              (self.vel_bias, self._vel_sigma, P.vel_bias_tau_s)):
+            phi = math.exp(-dt / tau)
+            b *= phi
+            b += sigma * math.sqrt(1.0 - phi * phi) * self.rng.standard_normal(b.shape)
+
+    def bias(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position bias (n, 3), velocity bias (n, 3)): the smooth part the controllers fly on."""
+        return self.pos_bias, self.vel_bias
+
+    def estimate(self, pos: np.ndarray, vel: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Estimated position and velocity (n, 3) for truth (n, 3); disabled = exact copies."""
+        pos = np.asarray(pos, dtype=float)
+        vel = np.asarray(vel, dtype=float)
+        if not self.params.enabled:
+            return pos.copy(), vel.copy()
+        pe = pos + self.pos_bias
+        ve = vel + self.vel_bias
+        if noise:
+            P = self.params
+            if P.pos_noise_m > 0:
+                pe = pe + P.pos_noise_m * self.rng.standard_normal(pe.shape)
+            if P.vel_noise > 0:
+                ve = ve + P.vel_noise * self.rng.standard_normal(ve.shape)
+        return pe, ve
+
+
+@dataclass(frozen=True)
+class DelayParams:
+    """Setpoint transport delay (s) for the horizontal (x, y, yaw) and vertical (z) parts."""
+
+    enabled: bool = True
+    delay_s_xy: float = 0.05
+    delay_s_z: float = 0.02
+
+    def __post_init__(self) -> None:
+        _check_nonneg(self, ("delay_s_xy", "delay_s_z"))
+
+    @classmethod
+    def off(cls) -> "DelayParams":
+        return cls(enabled=False)
+
+
+def _normalised(sp) -> tuple[SetpointKind, np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """Fields of a setpoint-like object with the ones its kind does not use set to NaN."""
+    kind = as_kind(sp.kind)
+    f = lambda x: np.full(3, np.nan) if x is None else np.asarray(x, dtype=float).reshape(3)  # noqa: E731
+    pos, vel, acc = f(sp.pos), f(sp.vel), f(sp.acc)
+    if kind in (SetpointKind.VELOCITY, SetpointKind.ACCELERATION):
+        pos[:] = np.nan
+    if kind == SetpointKind.ACCELERATION:
+        vel[:] = np.nan
+    y = math.nan if sp.yaw is None else float(sp.yaw)
+    yr = math.nan if sp.yaw_rate is None else float(sp.yaw_rate)
+    return kind, pos, vel, acc, y, yr
+
+
+def compose(xy_sp, z_sp) -> Setpoint:
+    """One setpoint from the horizontal (x, y, yaw) part of ``xy_sp`` and the z part of ``z_sp``.
+    The kind is the highest loop any axis uses (POSITION > VELOCITY > ACCELERATION); per-axis NaN
+    keeps each axis on its own loop, as in PX4's trajectory_setpoint."""
+    _, p1, v1, a1, y, yr = _normalised(xy_sp)
+    _, p2, v2, a2, _, _ = _normalised(z_sp)
+    pos = np.array([p1[0], p1[1], p2[2]])
+    vel = np.array([v1[0], v1[1], v2[2]])
+    acc = np.array([a1[0], a1[1], a2[2]])
+    if np.any(np.isfinite(pos)):
+        kind = SetpointKind.POSITION
+    elif np.any(np.isfinite(vel)):
+        kind = SetpointKind.VELOCITY
+    elif np.any(np.isfinite(acc)):
+        kind = SetpointKind.ACCELERATION
+    else:
+        kind = SetpointKind.NONE
+    none = lambda a: None if not np.any(np.isfinite(a)) else a  # noqa: E731
+    return Setpoint(kind, none(pos), none(vel), none(acc),
+                    None if math.isnan(y) else y, None if math.isnan(yr) else yr)
+
+
+class DelayLine:
+    """Delays setpoints of ``n`` vehicles: the horizontal part of a setpoint pushed at time t takes
+    effect at t + delay_s_xy, its vertical part at t + delay_s_z.
+
+    ``push(t, k, sp)``: sp is any object with kind (SetpointKind or name), pos, vel, acc, yaw,
+    yaw_rate. ``due(t)`` -> [(k, Setpoint)] to pass to ``Fleet.command_setpoint`` (each vehicle at
+    most once, only when its effective setpoint changed). ``clear(k)`` drops vehicle k's pending
+    setpoints (call it when the vehicle leaves OFFBOARD, so a stale setpoint cannot override HOLD).
+    Disabled or zero delay: a pushed setpoint is due at once.
+    """
+
+    def __init__(self, n: int, delay_s_xy: float = 0.05, delay_s_z: float = 0.02, enabled: bool = True):
+        DelayParams(enabled, delay_s_xy, delay_s_z)  # validates
+        self.n = int(n)
+        self.enabled = bool(enabled)
+        self.d_xy = float(delay_s_xy) if enabled else 0.0
+        self.d_z = float(delay_s_z) if enabled else 0.0
+        self._queue: list[deque] = [deque() for _ in range(self.n)]
+        self._cur: list[list] = [[None, None] for _ in range(self.n)]  # (xy entry, z entry) in effect
+        self._pending: set[int] = set()
+
+    @classmethod
+    def from_params(cls, n: int, params: DelayParams) -> "DelayLine":
+        return cls(n, params.delay_s_xy, params.delay_s_z, params.enabled)
+
+    def push(self, t: float, k: int, sp) -> None:
+        if not 0 <= k < self.n:
+            raise IndexError(f"DelayLine: vehicle {k} out of range (n = {self.n})")
+        self._queue[k].append((float(t), sp))
+        self._pending.add(k)
+
+    def clear(self, k: int) -> None:
+        self._queue[k].clear()
+        self._cur[k] = [None, None]
+        self._pending.discard(k)
+
+    def due(self, t: float) -> list[tuple[int, Setpoint]]:
+        out = []
+        eps = 1e-9
+        for k in sorted(self._pending):
+            q = self._queue[k]
+            cur = self._cur[k]
+            old = (cur[0], cur[1])
+            for entry in q:  # time order: keep the newest entry old enough for each part
+                if entry[0] <= t - self.d_xy + eps:
+                    cur[0] = entry
+                if entry[0] <= t - self.d_z + eps:
+                    cur[1] = entry
+            if cur[0] is not None and cur[1] is not None:
+                oldest = min(cur[0][0], cur[1][0])
+                while q and q[0][0] < oldest:
+                    q.popleft()
+            if q and q[-1] is cur[0] and q[-1] is cur[1]:
+                self._pending.discard(k)
+            # until both parts exist nothing is released: a setpoint missing an axis would free it
+            if cur[0] is None or cur[1] is None or (cur[0] is old[0] and cur[1] is old[1]):
+                continue
+            out.append((k, compose(cur[0][1], cur[1][1])))
+        return out

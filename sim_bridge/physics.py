@@ -1,0 +1,503 @@
+"""Vectorised PX4-like point-mass multicopter physics for N vehicles. Pure numpy, no I/O.
+
+Frame: one world NED frame (metres, m/s, m/s^2) shared by all vehicles; the ground is the plane
+z = 0 (every home sits at the same altitude). The server converts each vehicle's LOCAL_NED
+(relative to its own home) to and from this frame; ``Fleet`` knows nothing about homes.
+
+Model (docs/simulator.md, "Vehicle model"):
+- PX4's multicopter position controller, per axis: position P loop (MPC_XY_P, MPC_Z_P) -> velocity
+  setpoint (+ feedforward) -> velocity PID (MPC_*_VEL_{P,I,D}_ACC) with tracking anti-windup ->
+  acceleration setpoint (+ feedforward) -> limits (MPC_ACC_*, MPC_TILTMAX_AIR) -> a first-order
+  thrust lag (``accel_time_constant``) -> the vehicle. NaN in a setpoint axis = not controlled,
+  as in PX4's trajectory_setpoint.
+- The loop runs on the *estimated* state when an ``EstimateModel`` is attached (PX4 flies its EKF
+  estimate, not the truth), so estimate bias moves the true vehicle.
+- The airframe has SIH's linear drag (SIH_KDV / SIH_MASS = 1 /s) relative to the air (wind).
+  Drag plus PX4's default velocity gains give SIH's measured velocity step response.
+- Optional per-vehicle plant terms (offboard.sim.plants: ``acceleration(t, p, v, u) -> a``) replace
+  the nominal "acceleration = thrust acceleration" of an airborne, armed vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+G = 9.80665  # m/s^2, +z (down) in NED
+
+
+@dataclass(frozen=True)
+class VehicleLimits:
+    """PX4-like defaults; names follow PX4 parameters (lower case) where one exists."""
+
+    mpc_xy_vel_max: float = 12.0      # m/s
+    mpc_z_vel_max_up: float = 3.0     # m/s
+    mpc_z_vel_max_dn: float = 1.5     # m/s
+    mpc_acc_hor_max: float = 5.0      # m/s^2
+    mpc_acc_up_max: float = 4.0       # m/s^2
+    mpc_acc_down_max: float = 3.0     # m/s^2
+    mpc_tiltmax_air_deg: float = 45.0
+    mpc_yawrauto_max_deg: float = 45.0  # deg/s
+    mpc_xy_p: float = 0.95            # 1/s
+    mpc_z_p: float = 1.0              # 1/s
+    mpc_xy_vel_p_acc: float = 1.8     # 1/s
+    mpc_xy_vel_i_acc: float = 0.4     # 1/s^2
+    mpc_xy_vel_d_acc: float = 0.2     # s
+    mpc_z_vel_p_acc: float = 4.0
+    mpc_z_vel_i_acc: float = 2.0
+    mpc_z_vel_d_acc: float = 0.0
+    mc_yaw_p: float = 2.8             # 1/s, yaw error -> yaw rate
+    yaw_rate_time_constant: float = 0.1  # s
+    drag_per_s: float = 1.2           # linear drag toward the air (SIH: SIH_KDV/SIH_MASS = 1.0; 1.2 fits SIH's step response)
+    # Kept for a simpler model: 0 = use the PX4 PID loop above (default). > 0 = a first-order
+    # velocity loop with this time constant instead (no integrator, no drag compensation).
+    vel_time_constant: float = 0.0
+    accel_time_constant: float = 0.05  # s, thrust/attitude lag from acceleration setpoint
+    land_speed: float = 0.7           # MPC_LAND_SPEED
+    takeoff_speed: float = 1.5        # MPC_TKO_SPEED
+    spool_up_s: float = 3.0           # armed -> first possible liftoff
+
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"VehicleLimits.{name}: must be a finite number >= 0, got {value!r}")
+        if not 0 < self.mpc_tiltmax_air_deg < 90:
+            raise ValueError(f"VehicleLimits.mpc_tiltmax_air_deg: must be in (0, 90), got {self.mpc_tiltmax_air_deg}")
+        if self.accel_time_constant <= 0:
+            raise ValueError("VehicleLimits.accel_time_constant: must be > 0")
+
+
+class SetpointKind(IntEnum):
+    NONE = 0
+    POSITION = 1
+    VELOCITY = 2
+    ACCELERATION = 3
+
+
+_KIND_NAMES = {"none": SetpointKind.NONE, "position": SetpointKind.POSITION,
+               "velocity": SetpointKind.VELOCITY, "acceleration": SetpointKind.ACCELERATION}
+
+
+def as_kind(kind: Any) -> SetpointKind:
+    """SetpointKind from a SetpointKind, int or name ("position", ...)."""
+    if isinstance(kind, str):
+        try:
+            return _KIND_NAMES[kind.lower()]
+        except KeyError:
+            raise ValueError(f"unknown setpoint kind {kind!r}") from None
+    return SetpointKind(int(kind))
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A setpoint as the physics takes it (world NED). None / NaN entries are not controlled."""
+
+    kind: SetpointKind
+    pos: np.ndarray | None = None
+    vel: np.ndarray | None = None
+    acc: np.ndarray | None = None
+    yaw: float | None = None
+    yaw_rate: float | None = None
+
+
+class Task(IntEnum):
+    """What the vehicle's position controller is doing (set by command/hold/land/takeoff)."""
+    SETPOINT = 0
+    HOLD = 1
+    LAND = 2
+    TAKEOFF = 3
+
+
+def wrap_pi(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _vec3(x, what: str, k: int) -> np.ndarray:
+    if x is None:
+        return np.full(3, np.nan)
+    a = np.asarray(x, dtype=float).reshape(-1)
+    if a.shape != (3,):
+        raise ValueError(f"vehicle {k}: {what} must have 3 components, got shape {a.shape}")
+    if np.any(np.isinf(a)):
+        raise ValueError(f"vehicle {k}: {what} is infinite: {a.tolist()}")
+    return a
+
+
+def _scalar(x, what: str, k: int) -> float:
+    if x is None:
+        return math.nan
+    v = float(x)
+    if math.isinf(v):
+        raise ValueError(f"vehicle {k}: {what} is infinite")
+    return v
+
+
+class Wind:
+    """Per-vehicle wind velocity (n, 3) NED: a constant mean plus first-order Gauss-Markov gusts."""
+
+    def __init__(self, n: int, mean_ned=(0.0, 0.0, 0.0), gust_sigma: float = 0.0, gust_tau_s: float = 2.0,
+                 rng: np.random.Generator | None = None):
+        self.mean = np.asarray(mean_ned, dtype=float).reshape(3)
+        self.sigma = float(gust_sigma)
+        self.tau = float(gust_tau_s)
+        if not (np.all(np.isfinite(self.mean)) and self.sigma >= 0 and self.tau > 0):
+            raise ValueError(f"Wind: mean must be finite, gust_sigma >= 0 and gust_tau_s > 0 "
+                             f"(got {self.mean.tolist()}, {gust_sigma}, {gust_tau_s})")
+        self.rng = rng or np.random.default_rng()
+        self.gust = self.sigma * self.rng.standard_normal((n, 3)) if self.sigma > 0 else np.zeros((n, 3))
+
+    def update(self, dt: float) -> np.ndarray:
+        if self.sigma > 0:
+            phi = math.exp(-dt / self.tau)
+            self.gust *= phi
+            self.gust += self.sigma * math.sqrt(1 - phi * phi) * self.rng.standard_normal(self.gust.shape)
+        return self.velocity()
+
+    def velocity(self) -> np.ndarray:
+        return self.mean + self.gust
+
+
+class Fleet:
+    """N vehicles' truth state and PX4-like position/velocity/acceleration control.
+
+    Truth arrays (world NED): ``pos`` (n,3), ``vel`` (n,3), ``acc`` (n,3), ``yaw`` (n,) rad,
+    ``yaw_rate`` (n,) rad/s, ``armed`` (n,) bool, ``landed`` (n,) bool, ``t`` sim seconds.
+
+    ``estimator`` (sim_bridge.estimator.EstimateModel, optional): the controllers fly its biased
+    estimate, and ``step`` advances it (do not call its ``update`` yourself as well).
+    ``wind`` (Wind, optional) is advanced by ``step`` too.
+
+    A vehicle spawned ``airborne`` starts armed, spooled up, holding its spawn position.
+    """
+
+    def __init__(self, n: int, limits: VehicleLimits, positions: np.ndarray, airborne: np.ndarray,
+                 yaw: np.ndarray | None = None, plants: list | None = None, *,
+                 estimator=None, wind: Wind | None = None):
+        self.n = int(n)
+        self.limits = limits
+        self.pos = np.array(positions, dtype=float).reshape(self.n, 3)
+        if not np.all(np.isfinite(self.pos)):
+            raise ValueError("Fleet: positions must be finite")
+        air = np.broadcast_to(np.asarray(airborne, dtype=bool), (self.n,)).copy()
+        self.pos[~air, 2] = 0.0
+        if np.any(self.pos[air, 2] >= 0):
+            bad = int(np.flatnonzero(air & (self.pos[:, 2] >= 0))[0])
+            raise ValueError(f"Fleet: vehicle {bad} is airborne but at or below the ground (z = {self.pos[bad, 2]} >= 0 NED)")
+        self.vel = np.zeros((self.n, 3))
+        self.acc = np.zeros((self.n, 3))
+        self.yaw = np.zeros(self.n) if yaw is None else wrap_pi(np.array(yaw, dtype=float).reshape(self.n))
+        self.yaw_rate = np.zeros(self.n)
+        self.armed = air.copy()
+        self.landed = ~air
+        self.t = 0.0
+        self.plants = list(plants) if plants is not None else [None] * self.n
+        if len(self.plants) != self.n:
+            raise ValueError(f"Fleet: {len(self.plants)} plants for {self.n} vehicles")
+        # vehicles sharing one plant object are evaluated in one vectorised call
+        groups: dict[int, list[int]] = {}
+        for k, p in enumerate(self.plants):
+            if p is not None:
+                groups.setdefault(id(p), []).append(k)
+        self._plant_groups = [(self.plants[ks[0]], np.array(ks)) for ks in groups.values()]
+        self.estimator = estimator
+        self.wind = wind
+        # setpoint state (world NED, NaN = not controlled)
+        self.kind = np.full(self.n, int(SetpointKind.NONE))
+        self.task = np.full(self.n, int(Task.HOLD))
+        self.pos_sp = np.full((self.n, 3), np.nan)
+        self.vel_sp = np.full((self.n, 3), np.nan)
+        self.acc_sp = np.full((self.n, 3), np.nan)
+        self.yaw_sp = self.yaw.copy()
+        self.yaw_rate_sp = np.full(self.n, np.nan)
+        self._vz_up = np.full(self.n, limits.mpc_z_vel_max_up)
+        # controller state
+        self._vel_int = np.zeros((self.n, 3))
+        self._a_thr = np.zeros((self.n, 3))  # achieved thrust acceleration incl. gravity (net, no drag)
+        self._a_thr[~air] = (0.0, 0.0, 0.0)
+        self.armed_time = np.where(air, limits.spool_up_s, 0.0)
+        self._set_gains()
+        for k in np.flatnonzero(air):
+            self.hold(int(k))
+
+    def _set_gains(self) -> None:
+        L = self.limits
+        self._kp_pos = np.array([L.mpc_xy_p, L.mpc_xy_p, L.mpc_z_p])
+        self._kp_vel = np.array([L.mpc_xy_vel_p_acc, L.mpc_xy_vel_p_acc, L.mpc_z_vel_p_acc])
+        self._ki_vel = np.array([L.mpc_xy_vel_i_acc, L.mpc_xy_vel_i_acc, L.mpc_z_vel_i_acc])
+        self._kd_vel = np.array([L.mpc_xy_vel_d_acc, L.mpc_xy_vel_d_acc, L.mpc_z_vel_d_acc])
+        self._tan_tilt = math.tan(math.radians(L.mpc_tiltmax_air_deg))
+        self._yaw_rate_max = math.radians(L.mpc_yawrauto_max_deg)
+        if L.vel_time_constant > 0:  # first-order velocity loop: u = (v_sp - v) / tau, no I, no D
+            self._kp_vel = np.full(3, 1.0 / L.vel_time_constant)
+            self._ki_vel = np.zeros(3)
+            self._kd_vel = np.zeros(3)
+        with np.errstate(divide="ignore"):
+            self._arw = np.where(self._kp_vel > 0, 2.0 / self._kp_vel, 0.0)
+
+    # ------------------------------------------------------------------ feedback (what PX4 sees)
+    def feedback(self) -> tuple[np.ndarray, np.ndarray]:
+        """Position and velocity the controllers use: truth + the estimator's bias (no white noise)."""
+        if self.estimator is None:
+            return self.pos, self.vel
+        bp, bv = self.estimator.bias()
+        return self.pos + bp, self.vel + bv
+
+    # ------------------------------------------------------------------ inputs
+    def command(self, k: int, kind, pos=None, vel=None, acc=None, yaw=None, yaw_rate=None) -> None:
+        """Offboard setpoint for vehicle k (world NED). ``kind`` selects the primary loop: POSITION uses
+        pos (+ vel, acc feedforward), VELOCITY uses vel (+ acc), ACCELERATION uses acc only; NaN/None
+        axes are not controlled. yaw wins over yaw_rate; neither given = keep the current heading.
+        Raises ValueError for infinite values or wrong shapes (the server validates first)."""
+        kind = as_kind(kind)
+        p, v, a = _vec3(pos, "pos", k), _vec3(vel, "vel", k), _vec3(acc, "acc", k)
+        y, yr = _scalar(yaw, "yaw", k), _scalar(yaw_rate, "yaw_rate", k)
+        if kind == SetpointKind.VELOCITY:
+            p[:] = np.nan
+        elif kind == SetpointKind.ACCELERATION:
+            p[:] = np.nan
+            v[:] = np.nan
+        elif kind == SetpointKind.NONE:
+            self.hold(k)
+            self.task[k] = Task.SETPOINT
+            return
+        self.kind[k] = kind
+        self.task[k] = Task.SETPOINT
+        self.pos_sp[k], self.vel_sp[k], self.acc_sp[k] = p, v, a
+        self._vz_up[k] = self.limits.mpc_z_vel_max_up
+        self._set_yaw(k, y, yr)
+
+    def command_setpoint(self, k: int, sp) -> None:
+        """``command`` from any object with kind, pos, vel, acc, yaw, yaw_rate attributes."""
+        self.command(k, sp.kind, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+
+    def _set_yaw(self, k: int, y: float, yr: float) -> None:
+        if math.isfinite(y):
+            self.yaw_sp[k], self.yaw_rate_sp[k] = wrap_pi(y), math.nan
+        elif math.isfinite(yr):
+            self.yaw_sp[k], self.yaw_rate_sp[k] = math.nan, yr
+        else:
+            self.yaw_sp[k], self.yaw_rate_sp[k] = self.yaw[k], math.nan
+
+    def hold(self, k: int) -> None:
+        """PX4 HOLD: brake (at MPC_ACC_HOR_MAX / MPC_ACC_*_MAX) and hold there, keeping the heading."""
+        p, v = self.feedback()
+        p, v = p[k], v[k]
+        L = self.limits
+        stop = p.copy()
+        stop[:2] += v[:2] * np.linalg.norm(v[:2]) / (2 * max(L.mpc_acc_hor_max, 1e-3))
+        stop[2] += v[2] * abs(v[2]) / (2 * max(L.mpc_acc_down_max if v[2] > 0 else L.mpc_acc_up_max, 1e-3))
+        if self.landed[k]:
+            stop[2] = p[2]
+        self.task[k] = Task.HOLD
+        self.kind[k] = SetpointKind.POSITION
+        self.pos_sp[k], self.vel_sp[k], self.acc_sp[k] = stop, np.nan, np.nan
+        self._vz_up[k] = L.mpc_z_vel_max_up
+        self._set_yaw(k, math.nan, math.nan)
+
+    def land(self, k: int) -> None:
+        """Descend at land_speed over the current horizontal position; touchdown -> landed."""
+        p, _ = self.feedback()
+        self.task[k] = Task.LAND
+        self.kind[k] = SetpointKind.POSITION
+        self.pos_sp[k] = (p[k, 0], p[k, 1], np.nan)
+        self.vel_sp[k] = (np.nan, np.nan, self.limits.land_speed)
+        self.acc_sp[k] = np.nan
+        self._set_yaw(k, math.nan, math.nan)
+
+    def takeoff(self, k: int, altitude_m: float) -> None:
+        """Climb at takeoff_speed to ``altitude_m`` above the ground (home altitude), then hold."""
+        altitude_m = float(altitude_m)
+        if not (math.isfinite(altitude_m) and altitude_m > 0):
+            raise ValueError(f"vehicle {k}: takeoff altitude must be > 0 m, got {altitude_m}")
+        p, _ = self.feedback()
+        self.task[k] = Task.TAKEOFF
+        self.kind[k] = SetpointKind.POSITION
+        self.pos_sp[k] = (p[k, 0], p[k, 1], -altitude_m)
+        self.vel_sp[k] = np.nan
+        self.acc_sp[k] = np.nan
+        self._vz_up[k] = min(self.limits.takeoff_speed, self.limits.mpc_z_vel_max_up)
+        self._set_yaw(k, math.nan, math.nan)
+
+    def arm(self, k: int, armed: bool) -> None:
+        """Arm (motors spool up for spool_up_s before a liftoff is possible) or disarm (motors off:
+        an airborne vehicle falls)."""
+        armed = bool(armed)
+        if armed and not self.armed[k]:
+            self.armed_time[k] = 0.0
+            self._vel_int[k] = 0.0
+        if not armed:
+            self.armed_time[k] = 0.0
+        self.armed[k] = armed
+
+    # ------------------------------------------------------------------ dynamics
+    def _control(self, p_fb: np.ndarray, v_fb: np.ndarray, dt: float) -> np.ndarray:
+        """PX4 position -> velocity -> acceleration loop for all vehicles: returns the saturated
+        acceleration setpoint (n, 3), net of gravity (what the thrust should achieve)."""
+        L = self.limits
+        has_p = np.isfinite(self.pos_sp)
+        v_sp = np.where(has_p, self._kp_pos * (self.pos_sp - p_fb) + np.nan_to_num(self.vel_sp), self.vel_sp)
+        # velocity limits: horizontal norm, vertical up/down
+        vh = np.nan_to_num(v_sp[:, :2])
+        nh = np.sqrt(vh[:, 0] ** 2 + vh[:, 1] ** 2)
+        v_sp[:, :2] *= np.minimum(1.0, L.mpc_xy_vel_max / np.maximum(nh, 1e-9))[:, None]
+        v_sp[:, 2] = np.clip(v_sp[:, 2], -self._vz_up, L.mpc_z_vel_max_dn)
+        has_v = np.isfinite(v_sp)
+        err = np.where(has_v, v_sp - v_fb, 0.0)
+        u_vel = self._kp_vel * err + self._vel_int - self._kd_vel * self.acc
+        u = np.where(has_v, u_vel, 0.0) + np.nan_to_num(self.acc_sp)
+        u_sat = u.copy()
+        # acceleration limits (horizontal norm, vertical up/down), then the tilt limit
+        uh = np.sqrt(u[:, 0] ** 2 + u[:, 1] ** 2)
+        u_sat[:, 2] = np.clip(u[:, 2], -L.mpc_acc_up_max, L.mpc_acc_down_max)
+        h_max = np.minimum(L.mpc_acc_hor_max, self._tan_tilt * np.maximum(G - u_sat[:, 2], 0.0))
+        u_sat[:, :2] *= np.minimum(1.0, h_max / np.maximum(uh, 1e-9))[:, None]
+        # integrator with PX4's tracking anti-windup (Rundqwist): unwind while saturated
+        self._vel_int += np.where(has_v, self._ki_vel * (err - self._arw * (u - u_sat)) * dt, 0.0)
+        self._vel_int[:, 2] = np.clip(self._vel_int[:, 2], -G, G)
+        return u_sat
+
+    def step(self, dt: float) -> list[tuple[int, str]]:
+        """Advance every vehicle by dt seconds. Returns events (k, "liftoff" | "touchdown" |
+        "takeoff_complete") in vehicle order."""
+        L = self.limits
+        dt = float(dt)
+        if self.estimator is not None:
+            self.estimator.update(dt)
+        wind = self.wind.update(dt) if self.wind is not None else None
+        p_fb, v_fb = self.feedback()
+        u = self._control(p_fb, v_fb, dt)
+        self.armed_time += np.where(self.armed, dt, 0.0)
+        flying = self.armed & ~self.landed
+        may_lift = (self.landed & self.armed & (self.armed_time >= L.spool_up_s)
+                    & ((self.task == Task.SETPOINT) | (self.task == Task.TAKEOFF)) & (u[:, 2] < -0.05))
+        airborne = flying | may_lift | (~self.armed & ~self.landed)
+        # thrust: first-order lag toward the setpoint; motors off -> gravity only
+        target = np.where(self.armed[:, None], u, np.array([0.0, 0.0, G]))
+        alpha = 1.0 - math.exp(-dt / L.accel_time_constant)
+        self._a_thr += alpha * (target - self._a_thr)
+        a = self._a_thr.copy()
+        for plant, ks in self._plant_groups:
+            on = flying[ks]
+            if on.any():
+                ks = ks[on]
+                a[ks] = plant.acceleration(self.t, self.pos[ks], self.vel[ks], self._a_thr[ks])
+        air_v = self.vel - wind if wind is not None else self.vel
+        a -= L.drag_per_s * air_v
+        # integrate the airborne ones (semi-implicit Euler); the ones on the ground stay put
+        air = airborne[:, None]
+        v_new = np.where(air, self.vel + a * dt, 0.0)
+        self.acc = np.where(air, (v_new - self.vel) / dt if dt > 0 else a, 0.0)
+        self.vel = v_new
+        self.pos = np.where(air, self.pos + v_new * dt, self.pos)
+        # ground contact
+        events: list[tuple[int, str]] = []
+        lifted = may_lift
+        touch = airborne & (self.pos[:, 2] >= 0.0)
+        self.pos[:, 2] = np.minimum(self.pos[:, 2], 0.0)
+        down = touch & (self.vel[:, 2] >= 0.0)
+        if np.any(down):
+            self.vel[down] = 0.0
+            self.acc[down] = 0.0
+            self._a_thr[down] = 0.0
+        landed_now = (self.landed & ~lifted) | down
+        self._vel_int[landed_now] = 0.0  # PX4 resets the integrators while landed
+        self._a_thr[landed_now] = 0.0    # on the ground the thrust is "hover-equivalent" at liftoff
+        self.landed = landed_now
+        # yaw: setpoint through a P loop or a rate setpoint, rate-limited, first-order rate lag
+        yaw_err = wrap_pi(self.yaw_sp - self.yaw)
+        rate_cmd = np.where(np.isfinite(self.yaw_sp), L.mc_yaw_p * np.nan_to_num(yaw_err), np.nan_to_num(self.yaw_rate_sp))
+        rate_cmd = np.clip(rate_cmd, -self._yaw_rate_max, self._yaw_rate_max)
+        beta = 1.0 - math.exp(-dt / max(L.yaw_rate_time_constant, 1e-6))
+        self.yaw_rate = np.where(flying | lifted, self.yaw_rate + beta * (rate_cmd - self.yaw_rate), 0.0)
+        self.yaw = wrap_pi(self.yaw + self.yaw_rate * dt)
+        # takeoff complete -> hold at the takeoff target
+        done = (self.task == Task.TAKEOFF) & ~self.landed & (np.abs(p_fb[:, 2] - self.pos_sp[:, 2]) < 0.1)
+        self.task[done] = Task.HOLD
+        self._vz_up[done] = L.mpc_z_vel_max_up
+        self.t += dt
+        for k in np.flatnonzero(lifted | down | done):
+            if lifted[k]:
+                events.append((int(k), "liftoff"))
+            if down[k]:
+                events.append((int(k), "touchdown"))
+            if done[k]:
+                events.append((int(k), "takeoff_complete"))
+        return events
+
+    # ------------------------------------------------------------------ attitude
+    def thrust_specific_force(self) -> np.ndarray:
+        """Specific force of the thrust (n, 3) NED, m/s^2: points up (negative z) in hover."""
+        f = self._a_thr - np.array([0.0, 0.0, G])
+        f[self.landed | ~self.armed] = (0.0, 0.0, -G)
+        return f
+
+    def attitude(self) -> tuple[np.ndarray, np.ndarray]:
+        """Quaternions (n, 4) wxyz body FRD -> NED and Euler (n, 3) roll, pitch, yaw: body z along
+        minus the thrust's specific force (PX4's bodyzToAttitude), heading = yaw."""
+        R = attitude_matrix(self.thrust_specific_force(), self.yaw)
+        return rotation_to_quaternion(R), rotation_to_euler(R)
+
+
+# ---------------------------------------------------------------------- rotations (vectorised)
+
+def attitude_matrix(thrust_force: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) body FRD -> NED whose -z axis is along ``thrust_force`` (n, 3)
+    and whose heading is ``yaw`` (n,)."""
+    f = np.asarray(thrust_force, dtype=float)
+    nf = np.linalg.norm(f, axis=1, keepdims=True)
+    zb = np.where(nf > 1e-6, -f / np.maximum(nf, 1e-12), np.array([0.0, 0.0, 1.0]))
+    yc = np.stack([-np.sin(yaw), np.cos(yaw), np.zeros_like(yaw)], axis=1)
+    xb = np.cross(yc, zb)
+    xb /= np.linalg.norm(xb, axis=1, keepdims=True)
+    yb = np.cross(zb, xb)
+    return np.stack([xb, yb, zb], axis=2)
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) -> (n, 4) wxyz, w >= 0 (Shepperd's method, vectorised)."""
+    R = np.asarray(R, dtype=float)
+    tr = np.trace(R, axis1=1, axis2=2)
+    diag = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
+    best = np.argmax(diag, axis=1)
+    q = np.empty((R.shape[0], 4))
+    s = np.sqrt(np.maximum(1.0 + 2.0 * diag[np.arange(len(R)), best] - tr, 1e-12)) * 2.0  # 4 * |component|
+    r = R
+    c0 = best == 0
+    c1 = best == 1
+    c2 = best == 2
+    c3 = best == 3
+    q[c0] = np.stack([s[c0] / 4, (r[c0, 2, 1] - r[c0, 1, 2]) / s[c0], (r[c0, 0, 2] - r[c0, 2, 0]) / s[c0],
+                      (r[c0, 1, 0] - r[c0, 0, 1]) / s[c0]], axis=1)
+    q[c1] = np.stack([(r[c1, 2, 1] - r[c1, 1, 2]) / s[c1], s[c1] / 4, (r[c1, 0, 1] + r[c1, 1, 0]) / s[c1],
+                      (r[c1, 0, 2] + r[c1, 2, 0]) / s[c1]], axis=1)
+    q[c2] = np.stack([(r[c2, 0, 2] - r[c2, 2, 0]) / s[c2], (r[c2, 0, 1] + r[c2, 1, 0]) / s[c2], s[c2] / 4,
+                      (r[c2, 1, 2] + r[c2, 2, 1]) / s[c2]], axis=1)
+    q[c3] = np.stack([(r[c3, 1, 0] - r[c3, 0, 1]) / s[c3], (r[c3, 0, 2] + r[c3, 2, 0]) / s[c3],
+                      (r[c3, 1, 2] + r[c3, 2, 1]) / s[c3], s[c3] / 4], axis=1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q
+
+
+def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
+    """(n, 4) wxyz -> (n, 3, 3) rotation matrices (normalises q)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=-2)
+
+
+def rotation_to_euler(R: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) body -> NED to (n, 3) roll, pitch, yaw (ZYX, rad)."""
+    roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
+    pitch = np.arcsin(np.clip(-R[:, 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    return np.stack([roll, pitch, yaw], axis=1)
