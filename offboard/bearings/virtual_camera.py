@@ -41,7 +41,6 @@ from .sources import FrameQueue  # noqa: E402
 
 _WGS84_A = 6378137.0
 _WGS84_E2 = 6.69437999014e-3
-_MAX_PARSERS = 256  # one MAVLink parser per sender address; bounded against address floods
 
 
 @dataclass(frozen=True)
@@ -137,7 +136,8 @@ class SitlVirtualCamera:
         self._t_att = np.full(n, -np.inf)
         self._addr: list = [None] * n
         self._asked = np.full(n, -np.inf)
-        self._parsers: dict = {}
+        self._parser = mavlink2.MAVLink(None)
+        self._parser.robust_parsing = True  # bad bytes come back as BAD_DATA messages
         self._tx = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
         self.stats: Counter = Counter()
         self._queue_size = queue_size
@@ -197,17 +197,16 @@ class SitlVirtualCamera:
         """Parse one GCS-link datagram (never raises; bad data is counted)."""
         now = time.time() if now is None else now
         self.stats["datagrams"] += 1
-        parser = self._parsers.get(addr)
-        if parser is None:
-            if len(self._parsers) >= _MAX_PARSERS:
-                self._parsers.clear()
-            parser = self._parsers[addr] = mavlink2.MAVLink(None)
-            parser.robust_parsing = True
+        parser = self._parser
         try:
             msgs = parser.parse_buffer(data) or []
-        except Exception:
+        except Exception:  # robust_parsing should prevent this; count it
+            msgs = []
             self.stats["bad_data"] += 1
-            return
+        if parser.buf_len():  # a UDP datagram holds whole frames: leftovers are garbage, not a prefix
+            self.stats["bad_data"] += 1
+            parser.buf, parser.buf_index = bytearray(), 0
+            parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
         for msg in msgs:
             self._message(msg, addr, now)
 
