@@ -235,3 +235,22 @@ def test_cli_reports_a_busy_gcs_port(port_plan):
         busy.close()
     assert out.returncode == 1
     assert f"cannot bind UDP 127.0.0.1:{port_plan.gcs()}" in out.stderr and len(out.stderr.splitlines()) == 1
+
+
+async def test_virtual_camera_on_the_sim_bridge_gcs_link(port_plan):
+    """Against the built-in simulator's GCS links (sysid k+1, real MAVLink over UDP)."""
+    from sim_bridge.server import SimBridge
+
+    f = load_formation("configs/formations/cube.yaml").to_frame("ned")
+    async with SimBridge(f, port_plan=port_plan, estimate_error=False, delay=False, camera=False) as sim:
+        cam = SitlVirtualCamera(f, CameraParams(noise_deg=0.0, frame="frd", rate_hz=30), gcs_host="127.0.0.1",
+                                port_offset=port_plan.offset, send=False, observer=f.ids[0], request_rate_hz=30.0)
+        async with cam:
+            frame = await full_frame(cam, len(f.neighbours(f.ids[0])), timeout=8.0)
+            p = np.array(sim.fleet.pos, float)
+            q = sim.fleet.attitude()[0]
+    # the simulator streams no attitude on its GCS link by default: a frame proves the requests worked
+    assert cam.stats["interval_requests"] >= 2 and cam.stats["interval_acks"] >= 2
+    assert cam.stats["bad_data"] == 0
+    # the vehicles stand still: the camera's bearings are the simulator's true geometry
+    assert_true_geometry(f, p, q, frame, tol=3e-3)

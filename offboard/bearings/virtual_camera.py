@@ -7,9 +7,10 @@ vehicle's bearings with the shared ``CameraModel`` and sends them as wire-format
 ``send_host:PortPlan(port_offset).camera(k)``. With ``observer=<agent id>`` it is also a
 ``BearingSource`` of that vehicle's frames, in-process.
 
-Positions: GLOBAL_POSITION_INT (lat, lon, AMSL alt) -> local NED by a flat-earth (WGS-84
-tangent-plane) approximation about ``reference`` (default: the first position received).
-Bearings do not depend on the reference; the flat-earth error is below 1 cm over 1 km.
+Positions: GLOBAL_POSITION_INT (lat, lon, AMSL alt) -> local NED by a flat-earth approximation
+about ``reference`` (default: the first position received) on PX4's spherical earth (radius
+6371 km, as PX4's own lat/lon <-> local maps). Bearings do not depend on the reference; the
+flat-earth error grows with distance squared and stays below 1 cm within 300 m of it.
 Times: the vehicles' ``time_boot_ms`` is not UNIX time, so telemetry is stamped on arrival
 (``time.time()``) and positions are extrapolated to the exposure time with the reported velocity.
 """
@@ -39,8 +40,7 @@ from .camera_model import CameraFrame, CameraModel, CameraParams  # noqa: E402
 from .measurement import BearingMeasurement  # noqa: E402
 from .sources import FrameQueue  # noqa: E402
 
-_WGS84_A = 6378137.0
-_WGS84_E2 = 6.69437999014e-3
+EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH: its lat/lon <-> local NED maps use it
 
 
 @dataclass(frozen=True)
@@ -54,12 +54,9 @@ class GeoReference:
     def to_ned(self, lat_deg, lon_deg, alt_m) -> np.ndarray:
         """Flat-earth NED (..., 3) in metres of geodetic positions (broadcasting)."""
         lat0 = np.radians(self.lat_deg)
-        s2 = np.sin(lat0) ** 2
-        r_merid = _WGS84_A * (1 - _WGS84_E2) / (1 - _WGS84_E2 * s2) ** 1.5
-        r_normal = _WGS84_A / np.sqrt(1 - _WGS84_E2 * s2)
-        north = np.radians(np.asarray(lat_deg, float) - self.lat_deg) * r_merid
+        north = np.radians(np.asarray(lat_deg, float) - self.lat_deg) * EARTH_RADIUS_M
         dlon = (np.asarray(lon_deg, float) - self.lon_deg + 180.0) % 360.0 - 180.0
-        east = np.radians(dlon) * r_normal * np.cos(lat0)
+        east = np.radians(dlon) * EARTH_RADIUS_M * np.cos(lat0)
         down = -(np.asarray(alt_m, float) - self.alt_m)
         return np.stack(np.broadcast_arrays(north, east, down), axis=-1)
 
@@ -67,11 +64,8 @@ class GeoReference:
         """Inverse of ``to_ned``: (lat deg, lon deg, alt m)."""
         ned = np.asarray(ned, float)
         lat0 = np.radians(self.lat_deg)
-        s2 = np.sin(lat0) ** 2
-        r_merid = _WGS84_A * (1 - _WGS84_E2) / (1 - _WGS84_E2 * s2) ** 1.5
-        r_normal = _WGS84_A / np.sqrt(1 - _WGS84_E2 * s2)
-        lat = self.lat_deg + np.degrees(ned[..., 0] / r_merid)
-        lon = self.lon_deg + np.degrees(ned[..., 1] / (r_normal * np.cos(lat0)))
+        lat = self.lat_deg + np.degrees(ned[..., 0] / EARTH_RADIUS_M)
+        lon = self.lon_deg + np.degrees(ned[..., 1] / (EARTH_RADIUS_M * np.cos(lat0)))
         return lat, lon, self.alt_m - ned[..., 2]
 
 
@@ -336,8 +330,21 @@ def _pairs(text: str) -> dict:
     out = {}
     for item in filter(None, text.split(",")):
         s, _, a = item.partition(":")
-        out[int(s)] = int(a)
+        try:
+            out[int(s)] = int(a)
+        except ValueError:
+            raise ValueError(f"--sysid-map: expected SYSID:AGENT[,SYSID:AGENT...], got {item!r}") from None
     return out
+
+
+def _reference(text: str) -> GeoReference:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--ref: expected LAT,LON,ALT in degrees and metres, got {text!r}") from None
+    if not (abs(lat) <= 90 and abs(lon) <= 180 and np.isfinite(alt)):
+        raise ValueError(f"--ref: latitude/longitude out of range in {text!r}")
+    return GeoReference(lat, lon, alt)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -356,7 +363,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ref", default=None, help="NED origin LAT,LON,ALT (default: first position received)")
     p.add_argument("--sysid-map", default=None, help="SYSID:AGENT,... (default sysid k+1 -> k-th agent)")
     p.add_argument("--request-rate", type=float, default=None,
-                   help="ask vehicles for position/attitude at this rate, Hz (default: PX4's own rates)")
+                   help="ask every vehicle for GLOBAL_POSITION_INT and ATTITUDE_QUATERNION at this rate, Hz "
+                        "(default: the camera rate; 0: do not ask, use PX4's GCS-link defaults of 5 and 10 Hz)")
     p.add_argument("--seed", type=int, default=None, help="noise seed")
     p.add_argument("--stats-every", type=float, default=5.0, help="status line period, s (0: never)")
 
@@ -370,14 +378,12 @@ def run(args: argparse.Namespace) -> int:
         params = CameraParams(noise_deg=args.noise_deg, fov_half_angle_deg=args.fov_deg,
                               range_m=args.range_m, dropout=args.dropout, frame=args.frame,
                               rate_hz=args.rate, latency_s=args.latency_ms / 1000.0)
-        ref = None
-        if args.ref:
-            lat, lon, alt = (float(x) for x in args.ref.split(","))
-            ref = GeoReference(lat, lon, alt)
+        ref = _reference(args.ref) if args.ref else None
         sysid_map = _pairs(args.sysid_map) if args.sysid_map else None
+        request = args.rate if args.request_rate is None else args.request_rate
         camera = SitlVirtualCamera(formation, params, gcs_host=args.gcs_host, gcs_port=args.gcs_port,
                                    port_offset=args.port_offset, send_host=args.send_host,
-                                   sysid_map=sysid_map, reference=ref, request_rate_hz=args.request_rate,
+                                   sysid_map=sysid_map, reference=ref, request_rate_hz=request if request > 0 else None,
                                    rng=args.seed)
     except (FormationError, ValueError) as exc:
         print(f"offboard camera: {exc}", file=sys.stderr)
