@@ -118,9 +118,11 @@ async def test_in_process_observer_extrapolation_and_bad_input(port_plan, cube):
         vel = np.zeros((f.n, 3))
         vel[1] = [2.0, -1.0, 0.5]
         veh.telemetry(p, q, vel)
+        veh.send(0, veh.mavs[0].attitude_quaternion_encode(0, float("nan"), 0, 0, 0, 0, 0, 0))
         frame = await full_frame(cam, len(f.neighbours(f.ids[0])))
         assert_true_geometry(f, p, q, frame, tol=1e-2)
         assert cam.stats["bad_data"] >= 1 and cam.stats["unknown_sysid"] == 1
+        assert cam.stats["bad_attitude"] == 1 and np.all(np.isfinite(cam._q))
         # positions are extrapolated to the exposure time with the reported velocity
         t_rx = cam._t_pos[1]
         pos, _, present = cam.state_at(t_rx + 0.25)

@@ -23,6 +23,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
+import math  # noqa: E402
 import signal  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -59,6 +60,13 @@ class GeoReference:
         east = np.radians(dlon) * EARTH_RADIUS_M * np.cos(lat0)
         down = -(np.asarray(alt_m, float) - self.alt_m)
         return np.stack(np.broadcast_arrays(north, east, down), axis=-1)
+
+    def ned_of(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+        """Scalar ``to_ned`` for the per-message path (no array overhead)."""
+        dlon = (lon_deg - self.lon_deg + 180.0) % 360.0 - 180.0
+        return (math.radians(lat_deg - self.lat_deg) * EARTH_RADIUS_M,
+                math.radians(dlon) * EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg)),
+                self.alt_m - alt_m)
 
     def to_geodetic(self, ned) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Inverse of ``to_ned``: (lat deg, lon deg, alt m)."""
@@ -224,18 +232,20 @@ class SitlVirtualCamera:
                 return
             if self.reference is None:
                 self.reference = GeoReference(lat, lon, alt)
-            self._pos[k] = self.reference.to_ned(lat, lon, alt)
+            self._pos[k] = self.reference.ned_of(lat, lon, alt)
             self._vel[k] = (msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01)
             self._t_pos[k] = now
             self.stats["positions"] += 1
         elif kind in ("ATTITUDE_QUATERNION", "ATTITUDE"):
-            q = (np.array([msg.q1, msg.q2, msg.q3, msg.q4]) if kind == "ATTITUDE_QUATERNION"
-                 else att.from_euler(msg.roll, msg.pitch, msg.yaw))
-            norm = float(np.linalg.norm(q))
-            if not (np.all(np.isfinite(q)) and norm > 0.5):
+            q = ((msg.q1, msg.q2, msg.q3, msg.q4) if kind == "ATTITUDE_QUATERNION"
+                 else tuple(att.from_euler(msg.roll, msg.pitch, msg.yaw)))
+            norm = math.sqrt(sum(x * x for x in q))
+            if not (math.isfinite(norm) and norm > 0.5):  # NaN/inf in any component makes norm non-finite
                 self.stats["bad_attitude"] += 1
                 return
-            self._q[k], self._t_att[k] = q / norm, now
+            self._q[k] = q
+            self._q[k] /= norm
+            self._t_att[k] = now
             self.stats["attitudes"] += 1
         elif kind == "HEARTBEAT":
             self.stats["heartbeats"] += 1
