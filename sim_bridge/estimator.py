@@ -65,6 +65,7 @@ class EstimateModel:
         self.params = params or EstimateParams()
         self.rng = rng or np.random.default_rng()
         P = self.params
+        self._pending_dt = 0.0
         self._pos_sigma = np.array([P.pos_bias_sigma_m, P.pos_bias_sigma_m, P.pos_bias_sigma_m * P.height_extra])
         self._vel_sigma = np.full(3, P.vel_bias_sigma)
         if P.enabled:  # start in the stationary distribution, so statistics hold from t = 0
@@ -78,9 +79,15 @@ class EstimateModel:
     def enabled(self) -> bool:
         return self.params.enabled
 
+    UPDATE_PERIOD_S = 0.02  # biases change over tens of seconds: 50 Hz is plenty (exact discretisation)
+
     def update(self, dt: float) -> None:
         if not self.params.enabled or dt <= 0:
             return
+        self._pending_dt += dt
+        if self._pending_dt < self.UPDATE_PERIOD_S:
+            return
+        dt, self._pending_dt = self._pending_dt, 0.0
         P = self.params
         for b, sigma, tau in ((self.pos_bias, self._pos_sigma, P.pos_bias_tau_s),
                               (self.vel_bias, self._vel_sigma, P.vel_bias_tau_s)):

@@ -112,6 +112,10 @@ class Task(IntEnum):
     TAKEOFF = 3
 
 
+_SETPOINT, _HOLD, _LAND, _TAKEOFF = (int(t) for t in Task)
+_GRAVITY = np.array([0.0, 0.0, G])
+
+
 def wrap_pi(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
@@ -148,14 +152,21 @@ class Wind:
             raise ValueError(f"Wind: mean must be finite, gust_sigma >= 0 and gust_tau_s > 0 "
                              f"(got {self.mean.tolist()}, {gust_sigma}, {gust_tau_s})")
         self.rng = rng or np.random.default_rng()
+        self._pending_dt = 0.0
         self.gust = self.sigma * self.rng.standard_normal((n, 3)) if self.sigma > 0 else np.zeros((n, 3))
+        self._vel = self.mean + self.gust
+
+    UPDATE_PERIOD_S = 0.02  # gusts are Gauss-Markov with tau of seconds: 50 Hz updates suffice
 
     def update(self, dt: float) -> np.ndarray:
-        if self.sigma > 0:
+        self._pending_dt += dt
+        if self.sigma > 0 and self._pending_dt >= self.UPDATE_PERIOD_S:
+            dt, self._pending_dt = self._pending_dt, 0.0
             phi = math.exp(-dt / self.tau)
             self.gust *= phi
             self.gust += self.sigma * math.sqrt(1 - phi * phi) * self.rng.standard_normal(self.gust.shape)
-        return self.velocity()
+            self._vel = self.mean + self.gust
+        return self._vel
 
     def velocity(self) -> np.ndarray:
         return self.mean + self.gust
@@ -220,6 +231,7 @@ class Fleet:
         self._a_thr[~air] = (0.0, 0.0, 0.0)
         self.armed_time = np.where(air, limits.spool_up_s, 0.0)
         self._set_gains()
+        self._dirty = True
         for k in np.flatnonzero(air):
             self.hold(int(k))
 
@@ -263,6 +275,7 @@ class Fleet:
         elif kind == SetpointKind.NONE:
             self.hold(k)
             self.task[k] = Task.SETPOINT
+            self._dirty = True
             return
         self.kind[k] = kind
         self.task[k] = Task.SETPOINT
@@ -275,6 +288,7 @@ class Fleet:
         self.command(k, sp.kind, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
 
     def _set_yaw(self, k: int, y: float, yr: float) -> None:
+        self._dirty = True
         if math.isfinite(y):
             self.yaw_sp[k], self.yaw_rate_sp[k] = wrap_pi(y), math.nan
         elif math.isfinite(yr):
@@ -334,30 +348,50 @@ class Fleet:
         self.armed[k] = armed
 
     # ------------------------------------------------------------------ dynamics
-    def _control(self, p_fb: np.ndarray, v_fb: np.ndarray, dt: float) -> np.ndarray:
+    def _cache(self) -> None:
+        """Masks and NaN-free copies of the setpoints; recomputed only after a setpoint changed."""
+        self._has_p = np.isfinite(self.pos_sp)
+        self._pos_sp0 = np.where(self._has_p, self.pos_sp, 0.0)
+        self._vel_ff0 = np.where(np.isfinite(self.vel_sp), self.vel_sp, 0.0)
+        self._has_vff = np.isfinite(self.vel_sp)
+        self._acc_ff0 = np.where(np.isfinite(self.acc_sp), self.acc_sp, 0.0)
+        self._has_yaw = np.isfinite(self.yaw_sp)
+        self._yaw_sp0 = np.where(self._has_yaw, self.yaw_sp, 0.0)
+        self._yaw_rate0 = np.where(np.isfinite(self.yaw_rate_sp), self.yaw_rate_sp, 0.0)
+        self._may_lift_task = (self.task == _SETPOINT) | (self.task == _TAKEOFF)
+        self._dirty = False
+
+    def _control(self, p_fb: np.ndarray, v_fb: np.ndarray, drag: np.ndarray, dt: float) -> np.ndarray:
         """PX4 position -> velocity -> acceleration loop for all vehicles: returns the saturated
-        acceleration setpoint (n, 3), net of gravity (what the thrust should achieve)."""
+        thrust acceleration setpoint (n, 3), net of gravity. ``drag`` (n, 3) is the drag
+        acceleration now: MPC_ACC_* bound the vehicle's acceleration (thrust + drag), the tilt
+        limit bounds the thrust."""
         L = self.limits
-        has_p = np.isfinite(self.pos_sp)
-        v_sp = np.where(has_p, self._kp_pos * (self.pos_sp - p_fb) + np.nan_to_num(self.vel_sp), self.vel_sp)
+        has_p = self._has_p
+        v_sp = np.where(has_p, self._kp_pos * (self._pos_sp0 - p_fb) + self._vel_ff0, self._vel_ff0)
+        has_v = has_p | self._has_vff
         # velocity limits: horizontal norm, vertical up/down
-        vh = np.nan_to_num(v_sp[:, :2])
-        nh = np.sqrt(vh[:, 0] ** 2 + vh[:, 1] ** 2)
+        nh = np.hypot(v_sp[:, 0], v_sp[:, 1])
         v_sp[:, :2] *= np.minimum(1.0, L.mpc_xy_vel_max / np.maximum(nh, 1e-9))[:, None]
-        v_sp[:, 2] = np.clip(v_sp[:, 2], -self._vz_up, L.mpc_z_vel_max_dn)
-        has_v = np.isfinite(v_sp)
+        v_sp[:, 2] = np.minimum(np.maximum(v_sp[:, 2], -self._vz_up), L.mpc_z_vel_max_dn)
         err = np.where(has_v, v_sp - v_fb, 0.0)
-        u_vel = self._kp_vel * err + self._vel_int - self._kd_vel * self.acc
-        u = np.where(has_v, u_vel, 0.0) + np.nan_to_num(self.acc_sp)
-        u_sat = u.copy()
-        # acceleration limits (horizontal norm, vertical up/down), then the tilt limit
-        uh = np.sqrt(u[:, 0] ** 2 + u[:, 1] ** 2)
-        u_sat[:, 2] = np.clip(u[:, 2], -L.mpc_acc_up_max, L.mpc_acc_down_max)
-        h_max = np.minimum(L.mpc_acc_hor_max, self._tan_tilt * np.maximum(G - u_sat[:, 2], 0.0))
+        u = np.where(has_v, self._kp_vel * err + self._vel_int - self._kd_vel * self.acc, 0.0) + self._acc_ff0
+        # acceleration limits on what the vehicle does (thrust + drag), horizontal norm, vertical
+        k = u + drag
+        kz = np.minimum(np.maximum(k[:, 2], -L.mpc_acc_up_max), L.mpc_acc_down_max)
+        kh = np.hypot(k[:, 0], k[:, 1])
+        s = np.minimum(1.0, L.mpc_acc_hor_max / np.maximum(kh, 1e-9))
+        u_sat = np.empty_like(u)
+        u_sat[:, 0] = k[:, 0] * s - drag[:, 0]
+        u_sat[:, 1] = k[:, 1] * s - drag[:, 1]
+        u_sat[:, 2] = kz - drag[:, 2]
+        # tilt limit on the thrust; vertical thrust priority as in PX4
+        h_max = self._tan_tilt * np.maximum(G - u_sat[:, 2], 0.0)
+        uh = np.hypot(u_sat[:, 0], u_sat[:, 1])
         u_sat[:, :2] *= np.minimum(1.0, h_max / np.maximum(uh, 1e-9))[:, None]
         # integrator with PX4's tracking anti-windup (Rundqwist): unwind while saturated
-        self._vel_int += np.where(has_v, self._ki_vel * (err - self._arw * (u - u_sat)) * dt, 0.0)
-        self._vel_int[:, 2] = np.clip(self._vel_int[:, 2], -G, G)
+        self._vel_int += np.where(has_v, self._ki_vel * dt * (err - self._arw * (u - u_sat)), 0.0)
+        np.clip(self._vel_int[:, 2], -G, G, out=self._vel_int[:, 2])
         return u_sat
 
     def step(self, dt: float) -> list[tuple[int, str]]:
@@ -365,67 +399,70 @@ class Fleet:
         "takeoff_complete") in vehicle order."""
         L = self.limits
         dt = float(dt)
+        if self._dirty:
+            self._cache()
         if self.estimator is not None:
             self.estimator.update(dt)
         wind = self.wind.update(dt) if self.wind is not None else None
         p_fb, v_fb = self.feedback()
-        u = self._control(p_fb, v_fb, dt)
+        drag = -L.drag_per_s * (self.vel - wind if wind is not None else self.vel)
+        u = self._control(p_fb, v_fb, drag, dt)
         self.armed_time += np.where(self.armed, dt, 0.0)
         flying = self.armed & ~self.landed
         may_lift = (self.landed & self.armed & (self.armed_time >= L.spool_up_s)
-                    & ((self.task == Task.SETPOINT) | (self.task == Task.TAKEOFF)) & (u[:, 2] < -0.05))
-        airborne = flying | may_lift | (~self.armed & ~self.landed)
+                    & self._may_lift_task & (u[:, 2] < -0.05))
+        airborne = flying | may_lift | ~(self.armed | self.landed)
         # thrust: first-order lag toward the setpoint; motors off -> gravity only
-        target = np.where(self.armed[:, None], u, np.array([0.0, 0.0, G]))
-        alpha = 1.0 - math.exp(-dt / L.accel_time_constant)
-        self._a_thr += alpha * (target - self._a_thr)
+        target = np.where(self.armed[:, None], u, _GRAVITY)
+        self._a_thr += (1.0 - math.exp(-dt / L.accel_time_constant)) * (target - self._a_thr)
         a = self._a_thr.copy()
         for plant, ks in self._plant_groups:
             on = flying[ks]
             if on.any():
                 ks = ks[on]
                 a[ks] = plant.acceleration(self.t, self.pos[ks], self.vel[ks], self._a_thr[ks])
-        air_v = self.vel - wind if wind is not None else self.vel
-        a -= L.drag_per_s * air_v
+        a += drag
         # integrate the airborne ones (semi-implicit Euler); the ones on the ground stay put
         air = airborne[:, None]
-        v_new = np.where(air, self.vel + a * dt, 0.0)
-        self.acc = np.where(air, (v_new - self.vel) / dt if dt > 0 else a, 0.0)
-        self.vel = v_new
-        self.pos = np.where(air, self.pos + v_new * dt, self.pos)
+        self.acc = np.where(air, a, 0.0)
+        self.vel = np.where(air, self.vel + a * dt, 0.0)
+        self.pos = np.where(air, self.pos + self.vel * dt, self.pos)
         # ground contact
-        events: list[tuple[int, str]] = []
         lifted = may_lift
         touch = airborne & (self.pos[:, 2] >= 0.0)
-        self.pos[:, 2] = np.minimum(self.pos[:, 2], 0.0)
         down = touch & (self.vel[:, 2] >= 0.0)
-        if np.any(down):
+        if touch.any():
+            self.pos[touch, 2] = 0.0
             self.vel[down] = 0.0
             self.acc[down] = 0.0
-            self._a_thr[down] = 0.0
         landed_now = (self.landed & ~lifted) | down
-        self._vel_int[landed_now] = 0.0  # PX4 resets the integrators while landed
-        self._a_thr[landed_now] = 0.0    # on the ground the thrust is "hover-equivalent" at liftoff
+        if landed_now.any():
+            self._vel_int[landed_now] = 0.0  # PX4 resets the integrators while landed
+            self._a_thr[landed_now] = 0.0    # "hover-equivalent" thrust at the next liftoff
         self.landed = landed_now
         # yaw: setpoint through a P loop or a rate setpoint, rate-limited, first-order rate lag
-        yaw_err = wrap_pi(self.yaw_sp - self.yaw)
-        rate_cmd = np.where(np.isfinite(self.yaw_sp), L.mc_yaw_p * np.nan_to_num(yaw_err), np.nan_to_num(self.yaw_rate_sp))
-        rate_cmd = np.clip(rate_cmd, -self._yaw_rate_max, self._yaw_rate_max)
+        yaw_err = wrap_pi(self._yaw_sp0 - self.yaw)
+        rate_cmd = np.where(self._has_yaw, L.mc_yaw_p * yaw_err, self._yaw_rate0)
+        rate_cmd = np.minimum(np.maximum(rate_cmd, -self._yaw_rate_max), self._yaw_rate_max)
         beta = 1.0 - math.exp(-dt / max(L.yaw_rate_time_constant, 1e-6))
         self.yaw_rate = np.where(flying | lifted, self.yaw_rate + beta * (rate_cmd - self.yaw_rate), 0.0)
         self.yaw = wrap_pi(self.yaw + self.yaw_rate * dt)
         # takeoff complete -> hold at the takeoff target
-        done = (self.task == Task.TAKEOFF) & ~self.landed & (np.abs(p_fb[:, 2] - self.pos_sp[:, 2]) < 0.1)
-        self.task[done] = Task.HOLD
-        self._vz_up[done] = L.mpc_z_vel_max_up
+        done = (self.task == _TAKEOFF) & ~self.landed & (np.abs(p_fb[:, 2] - self._pos_sp0[:, 2]) < 0.1)
         self.t += dt
-        for k in np.flatnonzero(lifted | down | done):
-            if lifted[k]:
-                events.append((int(k), "liftoff"))
-            if down[k]:
-                events.append((int(k), "touchdown"))
-            if done[k]:
-                events.append((int(k), "takeoff_complete"))
+        events: list[tuple[int, str]] = []
+        if done.any():
+            self.task[done] = _HOLD
+            self._vz_up[done] = L.mpc_z_vel_max_up
+            self._dirty = True
+        if lifted.any() or down.any() or done.any():
+            for k in np.flatnonzero(lifted | down | done):
+                if lifted[k]:
+                    events.append((int(k), "liftoff"))
+                if down[k]:
+                    events.append((int(k), "touchdown"))
+                if done[k]:
+                    events.append((int(k), "takeoff_complete"))
         return events
 
     # ------------------------------------------------------------------ attitude
