@@ -74,16 +74,19 @@ async def enter_offboard(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint
             current["fn"] = setpoint_fn
             sent0 = counts["sent"]
             await asyncio.sleep(proof_of_life_s)
+            no_stream = counts["sent"] == sent0
+            if no_stream:
+                log.warning("sysid %s: no setpoint streamed for %.1f s before requesting OFFBOARD/arming",
+                            sysid, proof_of_life_s)
             if vehicle.state.mode != "OFFBOARD":
-                if counts["sent"] == sent0:
-                    log.warning("sysid %s: no setpoint streamed for %.1f s before requesting OFFBOARD",
-                                sysid, proof_of_life_s)
                 if not await vehicle.set_mode("OFFBOARD", confirm_timeout=mode_timeout):
                     log.warning("%s", vehicle.last_error)
                     continue
                 log.info("sysid %s: OFFBOARD confirmed from HEARTBEAT", sysid)
             if not vehicle.state.armed:
                 if not await vehicle.arm():
+                    if no_stream and vehicle.state.mode == "OFFBOARD":
+                        vehicle.last_error += " (OFFBOARD without a setpoint stream?)"
                     log.warning("%s", vehicle.last_error)
                     continue
                 log.info("sysid %s: armed (HEARTBEAT)", sysid)
@@ -97,14 +100,28 @@ async def enter_offboard(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint
                         "seconds": time.monotonic() - t_start}
             vehicle.last_error = (f"sysid {sysid}: lost OFFBOARD/arming during the handshake "
                                   f"(mode {vehicle.state.mode}, armed {vehicle.state.armed})")
-        raise HandshakeError(f"sysid {sysid}: OFFBOARD not entered after {retries} attempts: "
-                             f"{vehicle.last_error}")
+        reason = vehicle.last_error
+        await _leave_defined(vehicle, log)
+        raise HandshakeError(f"sysid {sysid}: OFFBOARD not entered after {retries} attempts: {reason}")
     finally:
         stream.cancel()
         try:
             await stream
         except asyncio.CancelledError:
             pass
+
+
+async def _leave_defined(vehicle: PX4Vehicle, log: logging.Logger) -> None:
+    """After a failed handshake: a disarmed vehicle parked in OFFBOARD goes back to HOLD; an
+    armed one is left to PX4's offboard-loss failsafe (the stream stops now)."""
+    s = vehicle.state
+    if not s.armed and s.mode == "OFFBOARD":
+        ok = await vehicle.set_mode("HOLD", confirm_timeout=2.0)
+        log.warning("sysid %s: handshake failed: disarmed, %s", vehicle.target_system,
+                    "back in HOLD" if ok else f"could not return to HOLD ({vehicle.last_error})")
+    elif s.armed:
+        log.error("sysid %s: handshake failed while armed in %s: setpoint stream stops, PX4's "
+                  "offboard-loss failsafe (COM_OBL_RC_ACT) takes over", vehicle.target_system, s.mode)
 
 
 async def _climb(vehicle: PX4Vehicle, current: dict, climb_to: float, speed: float, tol: float,

@@ -74,17 +74,22 @@ class MavsdkBackend:
             self.yaw_deg = math.degrees(yaw)
         await self.offboard.set_velocity_ned(VelocityNedYaw(n, e, d, self.yaw_deg))
 
-    async def start_offboard(self, v=(0.0, 0.0, 0.0), yaw: float | None = None) -> None:
-        """Set a first setpoint (MAVSDK refuses to start without one) and start OFFBOARD;
-        MAVSDK streams that setpoint at 20 Hz from here on."""
+    async def start_offboard(self, v=(0.0, 0.0, 0.0), yaw: float | None = None,
+                             proof_of_life_s: float = 1.2) -> None:
+        """Set a first setpoint (MAVSDK refuses to start without one), let MAVSDK stream it at
+        20 Hz for ``proof_of_life_s`` (PX4 wants > 1 s before OFFBOARD and before arming in
+        it), then start OFFBOARD."""
         from mavsdk.asyncio.plugins.offboard import OffboardError
 
         if yaw is None:
             try:
-                self.yaw_deg = float((await self.telemetry.attitude_euler()).yaw_deg)
-            except Exception:  # no attitude yet: keep 0
-                pass
+                heading = float((await self.telemetry.attitude_euler()).yaw_deg)
+            except Exception:
+                heading = math.nan
+            if math.isfinite(heading):  # MAVSDK reports NaN before the first ATTITUDE: keep 0
+                self.yaw_deg = heading
         await self._vel(v, yaw)
+        await asyncio.sleep(proof_of_life_s)
         try:
             await self.offboard.start()
         except OffboardError as e:

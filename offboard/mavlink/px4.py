@@ -437,10 +437,12 @@ class PX4Vehicle:
     async def set_param(self, name: str, value: float | int, int_type: bool = False, timeout: float = 1.0,
                         retries: int = 3) -> float | int:
         """PARAM_SET and wait for the echo; returns the value the vehicle now holds.
-        ParamError if the echo differs (refused) or never comes."""
+        ParamError if it echoes another value twice in a row (refused; one mismatch may be a late
+        reply to an earlier request) or never answers."""
         pid = self._param_id(name)
         wire, ptype = encode_param(value, int_type)
         want = decode_param(wire, ptype) if int_type else struct.unpack("<f", struct.pack("<f", wire))[0]
+        mismatches, got = 0, None
         for _ in range(retries + 1):
             self.send(self.link.mav.param_set_encode(self.target_system, self.target_component, pid, wire, ptype))
             try:
@@ -448,7 +450,11 @@ class PX4Vehicle:
             except asyncio.TimeoutError:
                 continue
             got = decode_param(msg.param_value, msg.param_type)
-            if got != want:
-                raise ParamError(f"sysid {self.target_system}: {name} = {want} not taken, vehicle holds {got}")
-            return got
+            if got == want:
+                return got
+            mismatches += 1
+            if mismatches >= 2:
+                break
+        if got is not None:
+            raise ParamError(f"sysid {self.target_system}: {name} = {want} not taken, vehicle holds {got}")
         raise ParamError(f"sysid {self.target_system}: no PARAM_VALUE echo for {name} after {retries + 1} sets")
