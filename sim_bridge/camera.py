@@ -120,7 +120,7 @@ class Camera:
             return
         if self._next_t is None:
             self._next_t = t_wall
-        if t_wall < self._next_t - 1e-9:
+        if t_wall < self._next_t - 1e-6:  # UNIX seconds resolve ~0.2 us
             return
         period = 1.0 / P.rate_hz
         # next exposure on the rate grid; skip missed slots instead of bursting
@@ -140,7 +140,7 @@ class Camera:
 
     def due(self, t_wall: float) -> list[tuple[int, bytes]]:
         out = []
-        while self._heap and self._heap[0][0] <= t_wall + 1e-9:
+        while self._heap and self._heap[0][0] <= t_wall + 1e-6:
             _, _, k, data = heapq.heappop(self._heap)
             out.append((k, data))
         return out
