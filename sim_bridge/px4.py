@@ -49,7 +49,7 @@ STREAM_MAX_GAP_S = 0.5      # >= 2 Hz
 STREAM_PROOF_S = 1.0        # for more than 1 s before OFFBOARD is entered
 LOSS_LATENCY_S = 0.05       # commander flags the loss ~50 ms after COM_OF_LOSS_T (observed 1.05 s)
 LAND_DETECT_S = 2.0         # land detector latency; + COM_DISARM_LAND (2 s) = ~4 s after touchdown
-NAV_CHECK_S = 0.05          # how often TAKEOFF/RTL progress is checked
+NAV_CHECK_S = 0.05          # how often RTL progress is checked
 
 
 @dataclass(frozen=True)
@@ -113,13 +113,14 @@ class Px4Vehicle:
     ``home`` is the home position in the physics NED frame (metres)."""
 
     def __init__(self, k: int, fleet, params: ParamTable, home: np.ndarray, deadlines: np.ndarray,
-                 apply_setpoint, *, airborne: bool = False, t: float = 0.0):
+                 apply_setpoint, *, airborne: bool = False, t: float = 0.0, on_leave_offboard=None):
         self.k = k
         self.fleet = fleet
         self.params = params
         self.home = np.asarray(home, dtype=float)
         self._deadlines = deadlines
         self._apply = apply_setpoint
+        self._leave_offboard = on_leave_offboard
         self.mode = "HOLD"
         self.last_sp_t = -math.inf
         self.stream_start_t = -math.inf
@@ -168,6 +169,8 @@ class Px4Vehicle:
 
     def _set_mode(self, t: float, mode: str, why: str) -> None:
         if mode != self.mode:
+            if self.mode == "OFFBOARD" and self._leave_offboard is not None:
+                self._leave_offboard(self.k)  # a delayed setpoint must not override the new mode
             log.info("vehicle %d: %s -> %s (%s) at t=%.3f", self.k + 1, self.mode, mode, why, t)
             self.events.append((t, f"mode {mode}"))
         self.mode = mode
@@ -213,18 +216,14 @@ class Px4Vehicle:
         pos = self.fleet.pos[self.k]
         z = min(pos[2], self.home[2] - self.params["RTL_RETURN_ALT"])
         self._rtl_z = z
-        self.fleet.command(self.k, _kind("position"), pos=np.array([pos[0], pos[1], z]))
+        self.fleet.command(self.k, "position", pos=np.array([pos[0], pos[1], z]))
 
     def _navigate(self, t: float) -> None:
         pos = self.fleet.pos[self.k]
-        if self.mode == "TAKEOFF" and self.armed:
-            if abs((self.home[2] - pos[2]) - self.takeoff_alt) < 0.3:
-                self.takeoff_alt = 0.0
-                self._set_mode(t, "HOLD", "takeoff complete")
-        elif self.mode == "RTL" and self.armed:
+        if self.mode == "RTL" and self.armed:
             if self.rtl_phase == "climb" and abs(pos[2] - self._rtl_z) < 0.5:
                 self.rtl_phase = "return"
-                self.fleet.command(self.k, _kind("position"),
+                self.fleet.command(self.k, "position",
                                    pos=np.array([self.home[0], self.home[1], self._rtl_z]))
             elif self.rtl_phase == "return" and np.hypot(*(pos[:2] - self.home[:2])) < 1.0:
                 self.rtl_phase = "land"
@@ -241,11 +240,15 @@ class Px4Vehicle:
         self._reschedule(t)
 
     def on_physics_event(self, t: float, what: str) -> None:
+        self.events.append((t, what))
         if what == "touchdown":
             self.touchdown_t = t
         elif what == "liftoff":
             self.touchdown_t = None
             self.took_off = True
+        elif what == "takeoff_complete" and self.mode == "TAKEOFF":
+            self.takeoff_alt = 0.0
+            self._set_mode(t, "HOLD", "takeoff complete")
         self._reschedule(t)
 
     def command(self, t: float, cmd: int, p: list[float]) -> int:
@@ -316,7 +319,7 @@ class Px4Vehicle:
                 d = min(d, self.arm_t + prflt)
             if self.touchdown_t is not None and self.params["COM_DISARM_LAND"] >= 0:
                 d = min(d, self.touchdown_t + LAND_DETECT_S + self.params["COM_DISARM_LAND"])
-            if self.mode == "TAKEOFF" or self.rtl_phase in ("climb", "return"):
+            if self.rtl_phase in ("climb", "return"):
                 d = min(d, t + NAV_CHECK_S)
         self._deadlines[self.k] = d
 
@@ -351,8 +354,3 @@ class Px4Vehicle:
             self._set_mode(t, "HOLD", "offboard lost")
             self._arm(t, False, "offboard lost: terminate/disarm")
 
-
-def _kind(name: str):
-    from sim_bridge.physics import SetpointKind
-    return {"position": SetpointKind.POSITION, "velocity": SetpointKind.VELOCITY,
-            "acceleration": SetpointKind.ACCELERATION}[name]

@@ -1,0 +1,84 @@
+"""``offboard sim``: run the PX4-like MAVLink multi-vehicle simulator until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+
+log = logging.getLogger("sim_bridge.cli")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--formation", required=True, help="formation YAML (e.g. configs/formations/cube.yaml)")
+    p.add_argument("--scenario", help="scenario YAML: spawn, homes, estimate/delay/camera parameters")
+    p.add_argument("--speed", type=float, default=1.0, help="sim time per wall time (default 1.0 = real time)")
+    p.add_argument("--port-offset", type=int, default=0, help="added to every PX4 SITL port (default 0)")
+    p.add_argument("--no-estimate-error", action="store_true", help="telemetry reports the truth")
+    p.add_argument("--no-delay", action="store_true", help="setpoints reach the physics at once")
+    p.add_argument("--no-camera", action="store_true", help="do not send simulated bearing datagrams")
+    p.add_argument("--duration", type=float, help="stop after this many sim seconds")
+    p.add_argument("--physics-hz", type=float, default=250.0, help="fixed physics step rate (default 250)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the estimate/camera noise")
+    p.add_argument("-v", "--verbose", action="store_true", help="log mode changes and failsafes")
+
+
+def port_table(sim) -> str:
+    pp = sim.port_plan
+    ids = sim.formation.ids
+    rows = [f"{'k':>3} {'agent':>5} {'sysid':>5} {'offboard bind':>13} {'-> client':>9} "
+            f"{'gcs bind':>8} {'-> gcs':>6} {'camera ->':>9}"]
+    for k in range(sim.n):
+        rows.append(f"{k:>3} {ids[k]:>5} {k + 1:>5} {pp.vehicle_offboard(k):>13} {pp.client_offboard(k):>9} "
+                    f"{pp.vehicle_gcs(k):>8} {pp.gcs():>6} {pp.camera(k):>9}")
+    return "\n".join(rows)
+
+
+async def _main(args) -> int:
+    from offboard.formation_file import load_formation
+    from offboard.ports import PortPlan
+    from sim_bridge.server import SimBridge
+    from sim_bridge.world import WorldConfig
+
+    formation = load_formation(args.formation)
+    if args.scenario:
+        world = WorldConfig.from_yaml(args.scenario, formation)
+    else:
+        world = WorldConfig.default(formation, formation.n)
+    sim = SimBridge(formation, world, PortPlan(args.port_offset), speed=args.speed,
+                    estimate_error=not args.no_estimate_error, delay=not args.no_delay,
+                    camera=not args.no_camera, physics_hz=args.physics_hz, seed=args.seed)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    async with sim:
+        print(f"sim_bridge: {sim.n} vehicles, formation {formation.name}, speed {args.speed}, "
+              f"physics {args.physics_hz:g} Hz", flush=True)
+        print(port_table(sim), flush=True)
+        print("sim_bridge: running", flush=True)
+        waiters = [asyncio.create_task(stop.wait())]
+        if args.duration is not None:
+            waiters.append(asyncio.create_task(sim.wait_sim(args.duration)))
+        done, pending = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        for w in pending:
+            w.cancel()
+        for w in done:
+            w.result()
+        print(f"sim_bridge: stopped at t={sim.t:.3f} s sim", flush=True)
+    return 0
+
+
+def run(args) -> int:
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not (args.speed > 0):
+        print(f"offboard sim: --speed must be > 0, got {args.speed}", file=sys.stderr)
+        return 2
+    try:
+        return asyncio.run(_main(args))
+    except (OSError, ValueError) as exc:
+        print(f"offboard sim: {exc}", file=sys.stderr)
+        return 1

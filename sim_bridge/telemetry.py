@@ -1,0 +1,189 @@
+"""Telemetry: default stream rates per link, the per-step snapshot they are built from, and one
+builder per message. Telemetry reports the *estimate* (EstimateModel); HIL_STATE_QUATERNION is truth.
+
+Each vehicle's local frame is PX4's: NED with its origin at the vehicle's own home (the ground
+point below its spawn), so LOCAL_POSITION_NED starts near (0, 0, 0) for every vehicle, as with
+several PX4 SITL instances. GLOBAL_POSITION_INT is home lat/lon/alt plus that local offset.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cached_property
+
+import numpy as np
+
+HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 30, 31
+LOCAL_POSITION_NED, GLOBAL_POSITION_INT, HIL_STATE_QUATERNION = 32, 33, 115
+AUTOPILOT_VERSION, HOME_POSITION, EXTENDED_SYS_STATE = 148, 242, 245
+
+# streamable messages, in a fixed column order of the scheduler's arrays
+STREAMS = (HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED,
+           GLOBAL_POSITION_INT, HIL_STATE_QUATERNION, HOME_POSITION, EXTENDED_SYS_STATE)
+COLUMN = {m: i for i, m in enumerate(STREAMS)}
+# messages REQUEST_MESSAGE can produce once
+REQUESTABLE = set(STREAMS) | {AUTOPILOT_VERSION}
+
+# Default rates (Hz). PX4's "onboard" mode streams more (ATTITUDE 100 Hz, GLOBAL_POSITION_INT 50 Hz);
+# these are trimmed to what an offboard client reads so one process can serve 200 vehicles.
+ONBOARD_RATES = {HEARTBEAT: 1.0, SYS_STATUS: 2.0, ATTITUDE: 10.0, ATTITUDE_QUATERNION: 30.0,
+                 LOCAL_POSITION_NED: 30.0, GLOBAL_POSITION_INT: 10.0, HIL_STATE_QUATERNION: 0.0,
+                 HOME_POSITION: 0.5, EXTENDED_SYS_STATE: 2.0}
+GCS_RATES = {HEARTBEAT: 1.0, SYS_STATUS: 1.0, ATTITUDE: 0.0, ATTITUDE_QUATERNION: 0.0,
+             LOCAL_POSITION_NED: 0.0, GLOBAL_POSITION_INT: 2.0, HIL_STATE_QUATERNION: 0.0,
+             HOME_POSITION: 0.5, EXTENDED_SYS_STATE: 1.0}
+
+EARTH_RADIUS_M = 6378137.0
+PX4_FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 official
+PX4_CAPABILITIES = (1 | 4 | 8 | 16 | 32 | 64 | 128 | 256 | 8192)  # mission float/int, command_int, bytewise
+                                                                 # params, ftp, attitude/local/global targets, mavlink2
+SENSORS = (1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 32768 | 65536 | (1 << 21) | (1 << 25))
+
+
+class Snapshot:
+    """Everything telemetry needs at one sim instant, computed lazily and vectorised over vehicles."""
+
+    def __init__(self, t: float, fleet, est_pos, est_vel, origin, home_lla):
+        self.t = t
+        self.fleet = fleet
+        self.est_pos = est_pos
+        self.est_vel = est_vel
+        self.origin = origin
+        self.home_lla = home_lla  # (n, 3): lat deg, lon deg, alt m AMSL
+
+    @cached_property
+    def time_boot_ms(self) -> int:
+        return int(self.t * 1000.0) & 0xFFFFFFFF
+
+    @cached_property
+    def attitude(self):
+        q, euler = self.fleet.attitude()
+        return np.asarray(q, float), np.asarray(euler, float)
+
+    @cached_property
+    def local(self) -> list:
+        """rows x, y, z, vx, vy, vz of the estimate in each vehicle's own local frame."""
+        return np.hstack([self.est_pos - self.origin, self.est_vel]).tolist()
+
+    def _global(self, pos_local, vel):
+        lat0 = np.radians(self.home_lla[:, 0])
+        lat = self.home_lla[:, 0] + np.degrees(pos_local[:, 0] / EARTH_RADIUS_M)
+        lon = self.home_lla[:, 1] + np.degrees(pos_local[:, 1] / (EARTH_RADIUS_M * np.cos(lat0)))
+        alt = self.home_lla[:, 2] - pos_local[:, 2]
+        return np.column_stack([
+            np.round(lat * 1e7), np.round(lon * 1e7), np.round(alt * 1000), np.round(-pos_local[:, 2] * 1000),
+            np.clip(np.round(vel * 100), -32768, 32767)[:, 0], np.clip(np.round(vel * 100), -32768, 32767)[:, 1],
+            np.clip(np.round(vel * 100), -32768, 32767)[:, 2]]).astype(np.int64).tolist()
+
+    @cached_property
+    def global_est(self) -> list:
+        return self._global(self.est_pos - self.origin, self.est_vel)
+
+    @cached_property
+    def global_truth(self) -> list:
+        return self._global(np.asarray(self.fleet.pos, float) - self.origin, np.asarray(self.fleet.vel, float))
+
+    @cached_property
+    def heading_cdeg(self) -> list:
+        return (np.round(np.degrees(np.mod(np.asarray(self.fleet.yaw, float), 2 * np.pi)) * 100) % 36000).astype(int).tolist()
+
+    @cached_property
+    def rates(self) -> list:
+        yr = np.asarray(self.fleet.yaw_rate, float)
+        return np.column_stack([np.zeros_like(yr), np.zeros_like(yr), yr]).tolist()
+
+    @cached_property
+    def accel_mg(self) -> list:
+        """Specific force in body axes, milli-g (HIL_STATE_QUATERNION)."""
+        q, _ = self.attitude
+        f = np.asarray(self.fleet.acc, float) - np.array([0.0, 0.0, 9.80665])
+        body = np.einsum("nji,nj->ni", quat_to_dcm(q), f)
+        return np.clip(np.round(body / 9.80665 * 1000), -32768, 32767).astype(int).tolist()
+
+
+def quat_to_dcm(q: np.ndarray) -> np.ndarray:
+    """(n, 4) wxyz body->NED quaternions -> (n, 3, 3) rotation matrices (v_ned = R v_body)."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def send(mav, msg_id: int, k: int, snap: Snapshot, vehicle, errors: int = 0) -> bool:
+    """Build and send message ``msg_id`` for vehicle ``k`` on link ``mav``; False if not buildable."""
+    if msg_id == HEARTBEAT:
+        mav.heartbeat_send(2, 12, vehicle.base_mode(), vehicle.custom_mode(), vehicle.system_status(), 3)
+    elif msg_id == LOCAL_POSITION_NED:
+        x, y, z, vx, vy, vz = snap.local[k]
+        mav.local_position_ned_send(snap.time_boot_ms, x, y, z, vx, vy, vz)
+    elif msg_id == ATTITUDE_QUATERNION:
+        q = snap.attitude[0][k]
+        r = snap.rates[k]
+        mav.attitude_quaternion_send(snap.time_boot_ms, q[0], q[1], q[2], q[3], r[0], r[1], r[2])
+    elif msg_id == ATTITUDE:
+        e = snap.attitude[1][k]
+        r = snap.rates[k]
+        mav.attitude_send(snap.time_boot_ms, e[0], e[1], e[2], r[0], r[1], r[2])
+    elif msg_id == GLOBAL_POSITION_INT:
+        lat, lon, alt, rel, vx, vy, vz = snap.global_est[k]
+        mav.global_position_int_send(snap.time_boot_ms, lat, lon, alt, rel, vx, vy, vz, snap.heading_cdeg[k])
+    elif msg_id == HIL_STATE_QUATERNION:
+        lat, lon, alt, _, vx, vy, vz = snap.global_truth[k]
+        q = snap.attitude[0][k].tolist()
+        r = snap.rates[k]
+        a = snap.accel_mg[k]
+        tas = int(min(65535, math.hypot(vx, vy, vz)))
+        mav.hil_state_quaternion_send(int(snap.t * 1e6), q, r[0], r[1], r[2], lat, lon, alt, vx, vy, vz,
+                                      tas, tas, a[0], a[1], a[2])
+    elif msg_id == SYS_STATUS:
+        mav.sys_status_send(SENSORS, SENSORS, SENSORS, 150, 16200, 500, 100, 0, min(errors, 65535), 0, 0, 0, 0)
+    elif msg_id == EXTENDED_SYS_STATE:
+        mav.extended_sys_state_send(0, vehicle.landed_state())
+    elif msg_id == HOME_POSITION:
+        lat, lon, alt = snap.home_lla[k]
+        mav.home_position_send(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                               0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(snap.t * 1e6))
+    elif msg_id == AUTOPILOT_VERSION:
+        mav.autopilot_version_send(PX4_CAPABILITIES, PX4_FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                   0, 0, 0x5349_4D00 + k + 1)
+    else:
+        return False
+    return True
+
+
+class StreamSchedule:
+    """Next-due times for every (link, stream), vectorised. Rates are in sim time."""
+
+    def __init__(self, n_links: int, default_rates: list[dict[int, float]], t0: float = 0.0,
+                 rng: np.random.Generator | None = None):
+        rng = rng or np.random.default_rng(0)
+        self.default = np.array([[r.get(m, 0.0) for m in STREAMS] for r in default_rates], dtype=float)
+        with np.errstate(divide="ignore"):
+            self.interval = np.where(self.default > 0, 1.0 / np.maximum(self.default, 1e-12), np.inf)
+        # staggered phases spread the load of many vehicles over each period
+        phase = rng.random(self.interval.shape)
+        self.next_due = t0 + np.where(np.isfinite(self.interval), phase * np.minimum(self.interval, 1.0), np.inf)
+
+    def due(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        links, cols = np.nonzero(self.next_due <= t)
+        if len(links):
+            nxt = self.next_due[links, cols] + self.interval[links, cols]
+            # fell behind by more than a period: do not burst, restart from now
+            self.next_due[links, cols] = np.where(nxt <= t, t + self.interval[links, cols], nxt)
+        return links, cols
+
+    def set_interval(self, link: int, msg_id: int, interval_us: float, t: float) -> bool:
+        """MAV_CMD_SET_MESSAGE_INTERVAL semantics: -1 off, 0 default, > 0 microseconds."""
+        if msg_id not in COLUMN:
+            return False
+        c = COLUMN[msg_id]
+        if interval_us == 0:
+            iv = 1.0 / self.default[link, c] if self.default[link, c] > 0 else np.inf
+        elif interval_us < 0:
+            iv = np.inf
+        else:
+            iv = max(interval_us * 1e-6, 1e-3)
+        self.interval[link, c] = iv
+        self.next_due[link, c] = t if np.isfinite(iv) else np.inf
+        return True
