@@ -65,7 +65,8 @@ class NDOBacksteppingController(_Base):
         super().__init__(edges, gains, batch_shape)
         gn = gains
         self.observer = NonlinearDisturbanceObserver(gn.r, gn.m1, gn.m2, gn.m3, gn.m4, self.shape,
-                                                     gn.observer_arg_limit, gn.observer_max_substep)
+                                                     gn.observer_arg_limit, gn.observer_max_substep,
+                                                     gn.observer_hold)
         self.filter = ButterworthFilter(gn.filter_order, gn.filter_cutoff_hz, self.shape)
         self.differentiator = DirtyDerivative(gn.alphadot_tau, self.shape)
         self.reset()

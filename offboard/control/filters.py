@@ -29,10 +29,14 @@ def saturate_norm(x: np.ndarray, limit: float | None) -> tuple[np.ndarray, np.nd
 
 
 class ButterworthFilter:
-    """Butterworth low-pass of order ``order`` and cut-off ``cutoff_hz``, designed for the sample
-    interval ``dt`` passed to ``step`` (redesigned, state carried over, whenever dt changes).
+    """Butterworth low-pass of order ``order`` and cut-off ``cutoff_hz``, designed with
+    ``scipy.signal.butter(..., output="sos")`` for the sample interval ``dt`` passed to ``step``
+    (designs cached by dt; on a change of dt the filter restarts at the steady state of its last
+    output, so it does not jump).
 
-    Implemented with ``scipy.signal.sosfilt`` and its ``zi`` state, vectorised over all elements.
+    One sample per call for every element of ``shape``: the second-order sections run in
+    transposed direct form II with the state layout of ``scipy.signal.sosfilt``'s ``zi``
+    (n_sections, 2, elements) -- the same recursion as sosfilt without its per-call overhead.
     """
 
     def __init__(self, order: int, cutoff_hz: float, shape: tuple):
@@ -43,13 +47,12 @@ class ButterworthFilter:
         self._y = np.zeros(self.shape)
 
     def design(self, dt: float) -> np.ndarray:
-        """SOS coefficients for sample interval dt (cached)."""
+        """SOS coefficients (n_sections, 6) for sample interval dt (cached)."""
         key = round(float(dt), 12)
         sos = self._designs.get(key)
         if sos is None:
             fs = 1.0 / dt
-            fc = min(self.cutoff_hz, NYQUIST_FRACTION * fs)
-            sos = signal.butter(self.order, fc, btype="low", fs=fs, output="sos")
+            sos = signal.butter(self.order, self.effective_cutoff_hz(dt), btype="low", fs=fs, output="sos")
             self._designs[key] = sos
         return sos
 
@@ -63,12 +66,18 @@ class ButterworthFilter:
 
     def step(self, dt: float, x: np.ndarray) -> np.ndarray:
         sos = self.design(dt)
-        x = np.asarray(x, float).reshape(1, -1)
         if self._zi is None or dt != self._dt:
-            # Start (or re-start after a redesign) at the steady state of the last output: no jump.
             self._zi = signal.sosfilt_zi(sos)[:, :, None] * self._y.reshape(1, 1, -1)
             self._dt = dt
-        y, self._zi = signal.sosfilt(sos, x, axis=0, zi=self._zi)
+        y = np.asarray(x, float).reshape(-1)
+        zi = self._zi
+        for k in range(sos.shape[0]):
+            b0, b1, b2, _, a1, a2 = sos[k]
+            z0, z1 = zi[k, 0], zi[k, 1]
+            out = b0 * y + z0
+            zi[k, 0] = b1 * y - a1 * out + z1
+            zi[k, 1] = b2 * y - a2 * out
+            y = out
         self._y = y.reshape(self.shape)
         return self._y
 

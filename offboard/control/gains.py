@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass, fields
 
 OBSERVER_INPUTS = ("applied", "filtered")
+OBSERVER_HOLDS = ("predicted", "zoh")
 
 
 def _check(obj, name: str, *, positive=False, nonneg=False, optional=False, integer=False) -> None:
@@ -55,6 +56,7 @@ class BacksteppingGains:
     max_accel: float | None = None
     observer_arg_limit: float | None = None
     observer_max_substep: float = 1e-3
+    observer_hold: str = "predicted"
 
     def __post_init__(self) -> None:
         for name in ("k1", "k2", "r", "alphadot_tau", "filter_cutoff_hz", "observer_max_substep"):
@@ -69,6 +71,9 @@ class BacksteppingGains:
         if self.observer_input not in OBSERVER_INPUTS:
             raise ValueError(f"BacksteppingGains.observer_input: must be one of {OBSERVER_INPUTS}, "
                              f"got {self.observer_input!r}")
+        if self.observer_hold not in OBSERVER_HOLDS:
+            raise ValueError(f"BacksteppingGains.observer_hold: must be one of {OBSERVER_HOLDS}, "
+                             f"got {self.observer_hold!r}")
 
     @property
     def protected(self) -> bool:
