@@ -24,7 +24,12 @@ from pathlib import Path
 _PR_SET_PDEATHSIG = 1
 
 
-def _child_setup() -> None:  # runs in the child between fork and exec
+def _child_setup(nice: int = 0) -> None:  # runs in the child between fork and exec
+    if nice:
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
     if sys.platform.startswith("linux"):
         try:
             import ctypes
@@ -108,14 +113,17 @@ class Swarm:
     children: list[Child] = field(default_factory=list)
     grace: float = 5.0
 
-    async def start(self, name: str, argv: list[str], log_dir: Path, env: dict | None = None) -> Child:
+    async def start(self, name: str, argv: list[str], log_dir: Path, env: dict | None = None,
+                    nice: int = 0) -> Child:
+        """Start ``argv`` in its own session; ``nice`` > 0 lowers its priority (e.g. so a
+        real-time simulator in this process keeps the CPU while the children import)."""
         log_dir.mkdir(parents=True, exist_ok=True)
         stem = name.replace(" ", "-")
         child = Child(name, list(argv), log_dir / f"{stem}.stdout", log_dir / f"{stem}.stderr")
         with open(child.stdout_path, "wb") as out, open(child.stderr_path, "wb") as err:
             child.proc = await asyncio.create_subprocess_exec(
                 *argv, stdin=asyncio.subprocess.DEVNULL, stdout=out, stderr=err,
-                start_new_session=True, preexec_fn=_child_setup, env=env)
+                start_new_session=True, preexec_fn=lambda: _child_setup(nice), env=env)
         child.started = time.monotonic()
         self.children.append(child)
         return child
