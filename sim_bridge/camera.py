@@ -145,5 +145,11 @@ class Camera:
             out.append((k, data))
         return out
 
+    @property
+    def next_capture_t(self) -> float | None:
+        """UNIX time of the next exposure (None before the first capture): skip computing the
+        attitude for ``capture`` before it."""
+        return self._next_t
+
     def pending(self) -> int:
         return len(self._heap)

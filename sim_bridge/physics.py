@@ -235,6 +235,13 @@ class Fleet:
         for k in np.flatnonzero(air):
             self.hold(int(k))
 
+    def set_limits(self, limits: VehicleLimits) -> None:
+        """Replace the limits/gains (e.g. after a PARAM_SET of an MPC_* parameter)."""
+        self.limits = limits
+        self._set_gains()
+        self._vz_up = np.where(self.task == _TAKEOFF, min(limits.takeoff_speed, limits.mpc_z_vel_max_up),
+                               limits.mpc_z_vel_max_up)
+
     def _set_gains(self) -> None:
         L = self.limits
         self._kp_pos = np.array([L.mpc_xy_p, L.mpc_xy_p, L.mpc_z_p])
@@ -483,40 +490,35 @@ class Fleet:
 
 def attitude_matrix(thrust_force: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """Rotation matrices (n, 3, 3) body FRD -> NED whose -z axis is along ``thrust_force`` (n, 3)
-    and whose heading is ``yaw`` (n,)."""
+    and whose heading is ``yaw`` (n,) (PX4's bodyzToAttitude; cross products written out)."""
     f = np.asarray(thrust_force, dtype=float)
-    nf = np.linalg.norm(f, axis=1, keepdims=True)
-    zb = np.where(nf > 1e-6, -f / np.maximum(nf, 1e-12), np.array([0.0, 0.0, 1.0]))
-    yc = np.stack([-np.sin(yaw), np.cos(yaw), np.zeros_like(yaw)], axis=1)
-    xb = np.cross(yc, zb)
-    xb /= np.linalg.norm(xb, axis=1, keepdims=True)
-    yb = np.cross(zb, xb)
-    return np.stack([xb, yb, zb], axis=2)
+    nf = np.sqrt(np.einsum("ij,ij->i", f, f))
+    ok = nf > 1e-6
+    zb = np.where(ok[:, None], -f / np.where(ok, nf, 1.0)[:, None], np.array([0.0, 0.0, 1.0]))
+    sy, cy = np.sin(yaw), np.cos(yaw)
+    z0, z1, z2 = zb[:, 0], zb[:, 1], zb[:, 2]
+    R = np.empty((len(f), 3, 3))
+    x = R[:, :, 0]
+    x[:, 0], x[:, 1], x[:, 2] = cy * z2, sy * z2, -sy * z1 - cy * z0   # x_b = y_c x z_b
+    x /= np.sqrt(np.einsum("ij,ij->i", x, x))[:, None]
+    R[:, 0, 1] = z1 * x[:, 2] - z2 * x[:, 1]                              # y_b = z_b x x_b
+    R[:, 1, 1] = z2 * x[:, 0] - z0 * x[:, 2]
+    R[:, 2, 1] = z0 * x[:, 1] - z1 * x[:, 0]
+    R[:, :, 2] = zb
+    return R
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) -> (n, 4) wxyz, w >= 0 (Shepperd's method, vectorised)."""
+    """(n, 3, 3) -> (n, 4) wxyz with w >= 0 (branch-free: magnitudes from the diagonal, signs from
+    the off-diagonal differences)."""
     R = np.asarray(R, dtype=float)
-    tr = np.trace(R, axis1=1, axis2=2)
-    diag = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
-    best = np.argmax(diag, axis=1)
+    r00, r11, r22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
     q = np.empty((R.shape[0], 4))
-    s = np.sqrt(np.maximum(1.0 + 2.0 * diag[np.arange(len(R)), best] - tr, 1e-12)) * 2.0  # 4 * |component|
-    r = R
-    c0 = best == 0
-    c1 = best == 1
-    c2 = best == 2
-    c3 = best == 3
-    q[c0] = np.stack([s[c0] / 4, (r[c0, 2, 1] - r[c0, 1, 2]) / s[c0], (r[c0, 0, 2] - r[c0, 2, 0]) / s[c0],
-                      (r[c0, 1, 0] - r[c0, 0, 1]) / s[c0]], axis=1)
-    q[c1] = np.stack([(r[c1, 2, 1] - r[c1, 1, 2]) / s[c1], s[c1] / 4, (r[c1, 0, 1] + r[c1, 1, 0]) / s[c1],
-                      (r[c1, 0, 2] + r[c1, 2, 0]) / s[c1]], axis=1)
-    q[c2] = np.stack([(r[c2, 0, 2] - r[c2, 2, 0]) / s[c2], (r[c2, 0, 1] + r[c2, 1, 0]) / s[c2], s[c2] / 4,
-                      (r[c2, 1, 2] + r[c2, 2, 1]) / s[c2]], axis=1)
-    q[c3] = np.stack([(r[c3, 1, 0] - r[c3, 0, 1]) / s[c3], (r[c3, 0, 2] + r[c3, 2, 0]) / s[c3],
-                      (r[c3, 1, 2] + r[c3, 2, 1]) / s[c3], s[c3] / 4], axis=1)
+    q[:, 0] = np.sqrt(np.maximum(0.0, 1.0 + r00 + r11 + r22))
+    q[:, 1] = np.copysign(np.sqrt(np.maximum(0.0, 1.0 + r00 - r11 - r22)), R[:, 2, 1] - R[:, 1, 2])
+    q[:, 2] = np.copysign(np.sqrt(np.maximum(0.0, 1.0 - r00 + r11 - r22)), R[:, 0, 2] - R[:, 2, 0])
+    q[:, 3] = np.copysign(np.sqrt(np.maximum(0.0, 1.0 - r00 - r11 + r22)), R[:, 1, 0] - R[:, 0, 1])
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     return q
 
 

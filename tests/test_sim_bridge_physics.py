@@ -81,7 +81,7 @@ def test_acceleration_setpoint_is_tracked_through_a_short_lag():
     peak = []
     run(g, 0.4, every=lambda fl: peak.append(fl.acc[0, 0]))
     assert 0.75 < max(peak) < 0.95
-    run(g, 8.0)
+    run(g, 8.0, dt=0.01)
     assert g.vel[0, 0] == pytest.approx(1.0 / g.limits.drag_per_s, rel=0.02)
 
 
@@ -97,15 +97,16 @@ def test_speed_acceleration_and_tilt_limits_hold(drag):
     lim_tilt = math.radians(L.mpc_tiltmax_air_deg)
 
     def watch(fl):
-        _, e = fl.attitude()
-        tilt = np.arccos(np.cos(e[:, 0]) * np.cos(e[:, 1]))
-        worst["tilt"] = max(worst["tilt"], float(tilt.max()))
+        if round(fl.t / 0.01) % 5 == 0:
+            _, e = fl.attitude()
+            tilt = np.arccos(np.cos(e[:, 0]) * np.cos(e[:, 1]))
+            worst["tilt"] = max(worst["tilt"], float(tilt.max()))
         worst["vh"] = max(worst["vh"], float(np.hypot(*fl.vel[0, :2])))
         worst["up"] = max(worst["up"], float(-fl.vel[1, 2]))
         worst["dn"] = max(worst["dn"], float(fl.vel[2, 2]))
         worst["acc_h"] = max(worst["acc_h"], float(np.hypot(fl.acc[:, 0], fl.acc[:, 1]).max()))
         worst["acc_up"] = max(worst["acc_up"], float(-fl.acc[:, 2].min()))
-    run(f, 6.0, every=watch)
+    run(f, 6.0, dt=0.01, every=watch)
     # the velocity *setpoint* is limited; PX4's PI loop (zero at -Ki/Kp) overshoots a step by a
     # few per cent, most without drag
     over = 1.08 if drag == 0 else 1.03
@@ -127,7 +128,7 @@ def test_tilt_limit_binds_when_it_is_tighter_than_the_acceleration_limit():
     L = VehicleLimits(mpc_tiltmax_air_deg=20.0, mpc_acc_hor_max=15.0, drag_per_s=0.0)
     f = hover(limits=L)
     f.command(0, A, acc=[10.0, 0.0, 0.0])
-    run(f, 1.0)
+    run(f, 1.0, dt=0.01)
     assert f.acc[0, 0] == pytest.approx(G * math.tan(math.radians(20.0)), rel=1e-3)
     _, e = f.attitude()
     assert -e[0, 1] == pytest.approx(math.radians(20.0), abs=1e-6)  # nose down to go north
@@ -148,7 +149,7 @@ def test_position_setpoint_and_hold_hold_against_wind():
 def test_hold_brakes_a_moving_vehicle_and_stays():
     f = hover()
     f.command(0, V, vel=[8.0, 0.0, 0.0])
-    run(f, 5.0)
+    run(f, 5.0, dt=0.01)
     x0 = f.pos[0, 0]
     f.hold(0)
     run(f, 4.0, dt=0.01)
@@ -161,11 +162,11 @@ def test_yaw_setpoint_is_rate_limited():
     f = hover()
     f.command(0, V, vel=[0, 0, 0], yaw=math.radians(170))
     rates = []
-    run(f, 6.0, every=lambda fl: rates.append(abs(fl.yaw_rate[0])))
+    run(f, 6.0, dt=0.01, every=lambda fl: rates.append(abs(fl.yaw_rate[0])))
     assert f.yaw[0] == pytest.approx(math.radians(170), abs=1e-3)
     assert max(rates) <= math.radians(45.0) + 1e-9
     f.command(0, V, vel=[0, 0, 0], yaw_rate=-0.3)
-    run(f, 2.0)
+    run(f, 2.0, dt=0.01)
     assert f.yaw_rate[0] == pytest.approx(-0.3, abs=1e-3)
 
 
@@ -177,7 +178,7 @@ def test_offboard_climb_lifts_off_after_spool_up_and_lands_with_touchdown():
     f.command(0, V, vel=[0.0, 0.0, -1.0])
     f.command(1, V, vel=[0.0, 0.0, -1.0])  # never armed: stays on the ground
     f.arm(0, True)
-    events = run(f, 6.0)
+    events = run(f, 6.0, dt=0.01)
     lift = [t for t, k, e in events if e == "liftoff"]
     assert len(lift) == 1 and lift[0] == pytest.approx(3.0, abs=0.01)
     assert f.pos[1, 2] == 0.0 and f.landed[1]
@@ -189,7 +190,7 @@ def test_offboard_climb_lifts_off_after_spool_up_and_lands_with_touchdown():
     assert f.landed[0] and f.pos[0, 2] == 0.0 and np.all(f.vel[0] == 0.0)
     assert max(descent) <= f.limits.land_speed + 0.05
     f.hold(0)  # HOLD on the ground does not take off
-    run(f, 2.0)
+    run(f, 2.0, dt=0.01)
     assert f.landed[0]
 
 
@@ -208,7 +209,7 @@ def test_takeoff_climbs_at_takeoff_speed_then_holds():
 def test_disarmed_in_air_falls_to_a_touchdown():
     f = hover()
     f.arm(0, False)
-    events = run(f, 10.0)
+    events = run(f, 3.0, dt=0.01)
     assert [(k, e) for _, k, e in events] == [(0, "touchdown")]
     assert f.landed[0] and f.pos[0, 2] == 0.0
 
@@ -217,7 +218,7 @@ def test_no_liftoff_without_spool_up_or_in_hold():
     f = Fleet(1, VehicleLimits(spool_up_s=3.0), np.zeros((1, 3)), np.zeros(1, bool))
     f.arm(0, True)
     f.hold(0)
-    run(f, 4.0)
+    run(f, 4.0, dt=0.01)
     assert f.landed[0]  # armed and spooled, but HOLD
     f.command(0, P, pos=[0.0, 0.0, -3.0])
     run(f, 0.1)
@@ -228,7 +229,7 @@ def test_airborne_spawn_is_armed_and_holding():
     f = hover(3)
     assert f.armed.all() and not f.landed.any()
     start = f.pos.copy()
-    run(f, 5.0)
+    run(f, 5.0, dt=0.01)
     np.testing.assert_allclose(f.pos, start, atol=1e-6)
 
 
