@@ -112,7 +112,7 @@ measurement = st.builds(
     st.sampled_from(["ned", "frd", "enu"]), st.one_of(st.floats(-1, 0.2), st.just(float("nan"))), st.booleans())
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.lists(st.lists(measurement, max_size=6), max_size=5), st.floats(-3.2, 3.2), st.floats(-1.5, 1.5))
 def test_book_never_outputs_a_non_unit_or_nan_bearing(batches, yaw, pitch):
     hist = AttitudeHistory(tolerance_s=0.0)

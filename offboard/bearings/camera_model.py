@@ -92,7 +92,8 @@ class CameraFrame:
 
 @dataclass(frozen=True)
 class EdgeBearings:
-    """All directed edges at once: ``edges`` (E, 2) indices (observer, target), ``vectors``
+    """All directed edges at once, sorted by observer then target index (the order of
+    ``sim_bridge.camera.Camera.edges``): ``edges`` (E, 2) indices (observer, target), ``vectors``
     (E, 3) noisy unit bearings in ``frame`` (zeros where not ``seen``), ``seen`` (E,) bool,
     ``dist`` (E,) true distances (m)."""
 
@@ -135,7 +136,7 @@ class CameraModel:
         self.params = params or CameraParams()
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self.edges, _ = formation.directed()
-        order = np.argsort(self.edges[:, 0], kind="stable")  # group edges by observer
+        order = np.lexsort((self.edges[:, 1], self.edges[:, 0]))  # by observer, then neighbour
         self.edges = self.edges[order]
         self._ids = np.asarray(formation.ids, dtype=int)
         self._cos_fov = (None if self.params.fov_half_angle_deg is None
