@@ -138,10 +138,9 @@ class DoubleIntegrator:
     disturbance: Callable[[float], object] | None = None
 
     def acceleration(self, t, p, v, u):
-        u = np.asarray(u, float)
-        if self.disturbance is None:
-            return np.broadcast_to(u, np.broadcast_shapes(np.shape(p), u.shape)).copy()
-        return np.broadcast_to(u + self.disturbance(t), np.broadcast_shapes(np.shape(p), u.shape)).copy()
+        a = np.array(u, float) if self.disturbance is None else np.asarray(u, float) + self.disturbance(t)
+        shape = np.shape(p)
+        return a if a.shape == shape else np.broadcast_to(a, np.broadcast_shapes(shape, a.shape)).copy()
 
 
 @dataclass(frozen=True)
@@ -158,7 +157,8 @@ class PaperPlant:
             a = a + self.f(t, np.asarray(p, float), np.asarray(v, float))
         if self.disturbance is not None:
             a = a + self.disturbance(t)
-        return np.broadcast_to(a, np.broadcast_shapes(np.shape(p), np.shape(v), np.shape(u))).copy()
+        shape = np.broadcast_shapes(np.shape(p), np.shape(v), np.shape(u))
+        return a if a.shape == shape else np.broadcast_to(a, shape).copy()
 
 
 # ---------------------------------------------------------------- from a scenario's `plant:` mapping
