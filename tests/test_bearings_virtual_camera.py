@@ -256,3 +256,23 @@ async def test_virtual_camera_on_the_sim_bridge_gcs_link(port_plan):
     assert cam.stats["bad_data"] == 0
     # the vehicles stand still: the camera's bearings are the simulator's true geometry
     assert_true_geometry(f, p, q, frame, tol=3e-3)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--sysid-map", "1-3"], "--sysid-map: expected SYSID:AGENT"),
+    (["--sysid-map", "1:99"], "sysid 1 -> agent 99: not an agent"),
+    (["--ref", "47.3,8.5"], "--ref: expected LAT,LON,ALT"),
+    (["--dropout", "2"], "camera.dropout: must be in [0, 1]"),
+    (["--fov-deg", "0"], "camera.fov_half_angle_deg"),
+])
+def test_cli_argument_errors_are_one_line(extra, message, capsys):
+    import argparse
+
+    from offboard.bearings import virtual_camera
+
+    parser = argparse.ArgumentParser()
+    virtual_camera.add_arguments(parser)
+    args = parser.parse_args(["--formation", "configs/formations/cube.yaml", *extra])
+    assert virtual_camera.run(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1

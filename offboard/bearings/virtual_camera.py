@@ -25,6 +25,7 @@ import argparse  # noqa: E402
 import asyncio  # noqa: E402
 import math  # noqa: E402
 import signal  # noqa: E402
+import socket  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections import Counter  # noqa: E402
@@ -163,8 +164,13 @@ class SitlVirtualCamera:
         self._gcs, _ = await loop.create_datagram_endpoint(
             lambda: _Protocol(self.handle_datagram, self.stats), local_addr=(self.gcs_host, self._gcs_port))
         if self.send:
-            self._out, _ = await loop.create_datagram_endpoint(
-                lambda: _Protocol(lambda d, a: None, self.stats), local_addr=(self.send_host, 0))
+            try:  # unbound: the kernel picks the source port (and address) per destination
+                self._out, _ = await loop.create_datagram_endpoint(
+                    lambda: _Protocol(lambda d, a: None, self.stats), family=socket.AF_INET)
+            except OSError:
+                self._gcs.close()
+                self._gcs = None
+                raise
         self._task = asyncio.create_task(self._run(), name="virtual-camera")
 
     async def close(self) -> None:
