@@ -1,7 +1,6 @@
 """Wire format round trips, and UdpBearingSource over real UDP sockets with malformed input."""
 
 import asyncio
-import json
 import os
 import socket
 
