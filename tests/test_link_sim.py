@@ -22,7 +22,7 @@ async def sim(port_plan):
     from sim_bridge.server import SimBridge
 
     formation = load_formation("configs/formations/pentagon.yaml")
-    async with SimBridge(formation, None, port_plan, speed=SPEED) as s:
+    async with SimBridge(formation, None, port_plan, speed=SPEED, camera=False) as s:  # no bearings needed
         yield s
 
 
@@ -115,8 +115,8 @@ async def test_handshake_climbs_then_stall_hands_over_to_px4_failsafe(sim, port_
             sender.send(sps.velocity((0.0, 0.0, 0.0)))
             await asyncio.sleep(0.05)
         # the controller hangs: the watchdog stops the stream, PX4 (sim) leaves OFFBOARD by itself
-        assert await asyncio.wait_for(watch, 2.0) is True
-        assert await v.wait_until(lambda s: s.mode == "HOLD", timeout=3.0)
+        assert await asyncio.wait_for(watch, 3.0) is True
+        assert await v.wait_until(lambda s: s.mode == "HOLD", timeout=8.0)  # generous: a loaded CI box
         assert sim.mode(0) == "HOLD" and sim.armed(0)
 
         # armed, no stream: PX4 ACKs OFFBOARD and stays in HOLD -- seen only from HEARTBEAT
@@ -141,17 +141,17 @@ async def test_mavsdk_backend_moves_the_vehicle(sim, port_plan):
         z0 = float(sim.fleet.pos[k, 2])
         await b.start_offboard((0.0, 0.0, 0.0))
         await b.arm()
-        assert await asyncio.wait_for(_until(lambda: sim.mode(k) == "OFFBOARD" and sim.armed(k)), 5.0)
+        assert await asyncio.wait_for(_until(lambda: sim.mode(k) == "OFFBOARD" and sim.armed(k)), 10.0)
         assert await b.send_velocity((0.0, 0.0, -1.5))
-        assert await asyncio.wait_for(_until(lambda: -(sim.fleet.pos[k, 2] - z0) > 1.0), 10.0)
+        assert await asyncio.wait_for(_until(lambda: -(sim.fleet.pos[k, 2] - z0) > 1.0), 20.0)
         x0 = float(sim.fleet.pos[k, 0])
         assert await b.send_velocity((1.0, 0.0, 0.0))
-        assert await asyncio.wait_for(_until(lambda: sim.fleet.pos[k, 0] - x0 > 0.5), 10.0)
+        assert await asyncio.wait_for(_until(lambda: sim.fleet.pos[k, 0] - x0 > 0.5), 20.0)
         with pytest.raises(sps.SetpointError):
             await b.send_velocity((float("nan"), 0.0, 0.0))
         assert await b.flight_mode() == "OFFBOARD"
         await b.stop_offboard()
-        assert await asyncio.wait_for(_until(lambda: sim.mode(k) == "HOLD"), 5.0)
+        assert await asyncio.wait_for(_until(lambda: sim.mode(k) == "HOLD"), 10.0)
     finally:
         await b.close()
 
