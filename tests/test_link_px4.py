@@ -1,0 +1,106 @@
+"""PX4 helpers without a vehicle: mode table, parameter encoding, state from encoded telemetry,
+attitude history lookups."""
+
+import math
+import os
+import struct
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from offboard.mavlink import px4  # noqa: E402
+
+
+@pytest.mark.parametrize("name, custom", [("OFFBOARD", 393216), ("POSCTL", 196608), ("HOLD", 50593792),
+                                          ("TAKEOFF", 33816576), ("RTL", 84148224), ("LAND", 100925440)])
+def test_mode_table_matches_px4(name, custom):
+    assert px4.custom_mode(name) == custom
+    assert px4.mode_name(custom) == name
+
+
+def test_unknown_modes_and_names():
+    assert px4.mode_name(4 << 16 | 9 << 24) == "MODE(4/9)"
+    assert px4.mode_name(3 << 16 | 1 << 24) == "POSCTL"  # a POSCTL sub mode is still POSCTL
+    with pytest.raises(ValueError, match="unknown PX4 mode 'FLY'"):
+        px4.custom_mode("FLY")
+    assert px4.result_name(1) == "TEMPORARILY_REJECTED" and px4.result_name(None) == "NO_ACK"
+    assert px4.command_name(176) == "DO_SET_MODE"
+
+
+@pytest.mark.parametrize("value", [0, 1, 5, -1, 2**31 - 1, -(2**31)])
+def test_int32_params_travel_bytewise(value):
+    wire, ptype = px4.encode_param(value, int_type=True)
+    assert ptype == mavlink2.MAV_PARAM_TYPE_INT32
+    assert struct.pack("<f", wire) == struct.pack("<i", value)
+    # through a real PARAM_VALUE frame and back
+    mav = mavlink2.MAVLink(None, 1, 1)
+    frame = mav.param_value_encode(b"COM_OBL_RC_ACT", wire, ptype, 1, 0).pack(mav)
+    msg = mavlink2.MAVLink(None, 2, 1).parse_buffer(frame)[0]
+    assert px4.decode_param(msg.param_value, msg.param_type) == value
+
+
+def test_param_encoding_refuses_bad_values():
+    with pytest.raises(ValueError, match="whole"):
+        px4.encode_param(1.5, int_type=True)
+    with pytest.raises(ValueError, match="out of range"):
+        px4.encode_param(2**31, int_type=True)
+    with pytest.raises(ValueError, match="finite"):
+        px4.encode_param(math.nan, int_type=False)
+    assert px4.encode_param(1.5, int_type=False) == (1.5, mavlink2.MAV_PARAM_TYPE_REAL32)
+
+
+def _decoded(msg):
+    mav = mavlink2.MAVLink(None, 1, 1)
+    out = mavlink2.MAVLink(None, 255, 0).parse_buffer(msg.pack(mav))[0]
+    out._rx_time = 1000.0
+    return out
+
+
+def test_state_from_encoded_telemetry():
+    s = px4.VehicleState(sysid=1)
+    s.update(_decoded(mavlink2.MAVLink_heartbeat_message(2, 12, 157, 393216, 4, 3)))
+    assert s.mode == "OFFBOARD" and s.armed and s.heartbeat_time == 1000.0
+    s.update(_decoded(mavlink2.MAVLink_local_position_ned_message(1, 1.0, 2.0, -3.0, 0.1, 0.2, -0.3)))
+    assert np.allclose(s.position, [1, 2, -3]) and np.allclose(s.velocity, [0.1, 0.2, -0.3])
+    assert s.altitude == pytest.approx(3.0)
+    s.update(_decoded(mavlink2.MAVLink_extended_sys_state_message(0, mavlink2.MAV_LANDED_STATE_IN_AIR)))
+    assert s.landed == "IN_AIR"
+    s.update(_decoded(mavlink2.MAVLink_global_position_int_message(1, 473977418, 85455939, 488000, 3000,
+                                                                    100, -50, 0, 9000)))
+    lat, lon, alt, rel = s.global_position
+    assert lat == pytest.approx(47.3977418) and rel == pytest.approx(3.0)
+    assert np.allclose(s.global_velocity, [1.0, -0.5, 0.0])
+    s.update(_decoded(mavlink2.MAVLink_heartbeat_message(2, 12, 29, 50593792, 3, 3)))
+    assert s.mode == "HOLD" and not s.armed and s.heartbeats == 2
+
+
+def quat_yaw(yaw):
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def test_attitude_history_interpolates_and_bounds():
+    h = px4.AttitudeHistory(capacity=8)
+    for i in range(12):  # wraps the ring
+        h.add(100.0 + 0.1 * i, quat_yaw(0.1 * i))
+    q = h.at(100.85)
+    assert q is not None
+    yaw = 2 * math.atan2(q[3], q[0])
+    assert yaw == pytest.approx(0.85, abs=1e-3)
+    assert np.allclose(h.at(100.4), quat_yaw(0.4))  # oldest kept sample (0..3 were overwritten)
+    assert h.at(100.0) is None  # overwritten long ago and > max_gap before the oldest
+    assert h.at(102.0) is None  # too far in the future
+    assert np.allclose(h.at(101.15), quat_yaw(1.1))  # just after the newest: the newest
+
+
+def test_attitude_history_takes_the_short_arc():
+    h = px4.AttitudeHistory()
+    q0 = quat_yaw(3.1)
+    q1 = quat_yaw(-3.1)  # 0.08 rad from q0 but dot(q0, q1) < 0: naive lerp would pass through yaw 0
+    h.add(0.0, q0)
+    h.add(0.1, q1)
+    q = h.at(0.05)
+    yaw = 2 * math.atan2(q[3], q[0])
+    assert abs(abs(yaw) - math.pi) < 0.01
