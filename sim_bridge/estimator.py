@@ -121,8 +121,8 @@ class DelayParams:
     """Setpoint transport delay (s) for the horizontal (x, y, yaw) and vertical (z) parts."""
 
     enabled: bool = True
-    delay_s_xy: float = 0.05
-    delay_s_z: float = 0.02
+    delay_s_xy: float = 0.15   # with the loop's own lag: SIH's step response and ~0.5 s effective lag
+    delay_s_z: float = 0.03    # ~0.25 s effective vertical lag
 
     def __post_init__(self) -> None:
         _check_nonneg(self, ("delay_s_xy", "delay_s_z"))
@@ -179,7 +179,7 @@ class DelayLine:
     Disabled or zero delay: a pushed setpoint is due at once.
     """
 
-    def __init__(self, n: int, delay_s_xy: float = 0.05, delay_s_z: float = 0.02, enabled: bool = True):
+    def __init__(self, n: int, delay_s_xy: float = 0.15, delay_s_z: float = 0.03, enabled: bool = True):
         DelayParams(enabled, delay_s_xy, delay_s_z)  # validates
         self.n = int(n)
         self.enabled = bool(enabled)

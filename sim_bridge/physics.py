@@ -52,7 +52,7 @@ class VehicleLimits:
     mpc_z_vel_d_acc: float = 0.0
     mc_yaw_p: float = 2.8             # 1/s, yaw error -> yaw rate
     yaw_rate_time_constant: float = 0.1  # s
-    drag_per_s: float = 1.2           # linear drag toward the air (SIH: SIH_KDV/SIH_MASS = 1.0; 1.2 fits SIH's step response)
+    drag_per_s: float = 1.0           # SIH_KDV / SIH_MASS (SIH defaults): linear drag toward the air
     # Kept for a simpler model: 0 = use the PX4 PID loop above (default). > 0 = a first-order
     # velocity loop with this time constant instead (no integrator, no drag compensation).
     vel_time_constant: float = 0.0

@@ -21,9 +21,9 @@ spawn:
   spacing_m: 2.0                          # ground layout: minimum horizontal spacing
   altitude_m: 5.0                         # airborne: height of the lowest vehicle (shapes)
   yaw_deg: 0                              # or {id: deg}
-limits: {mpc_xy_vel_max: 12.0, drag_per_s: 1.2, ...}  # sim_bridge.physics.VehicleLimits fields
+limits: {mpc_xy_vel_max: 12.0, drag_per_s: 1.0, ...}  # sim_bridge.physics.VehicleLimits fields
 estimate: {enabled: true, pos_bias_sigma_m: 0.15, ...} # sim_bridge.estimator.EstimateParams
-delay: {enabled: true, delay_s_xy: 0.05, delay_s_z: 0.02}
+delay: {enabled: true, delay_s_xy: 0.15, delay_s_z: 0.03}
 camera: {rate_hz: 30, noise_deg: 0.5, fov_half_angle_deg: none, range_m: none, dropout: 0,
          latency_s: 0.03, frame: frd}
 wind: {velocity_ned: [0, 0, 0], gust_sigma: 0.0, gust_tau_s: 2.0}

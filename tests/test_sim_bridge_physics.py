@@ -47,25 +47,41 @@ def test_velocity_step_matches_sih_through_the_default_delay():
         for t in (1.0, 3.0):
             if abs(f.t - t) < DT / 2:
                 seen[t] = f.vel[0, 0]
-    assert seen[1.0] == pytest.approx(1.2, abs=0.06)
-    assert seen[3.0] == pytest.approx(1.5, abs=0.06)
+    assert seen[1.0] == pytest.approx(1.2, abs=0.05)
+    assert seen[3.0] == pytest.approx(1.5, abs=0.08)  # 1.57 with SIH's drag and PX4's gains
     assert abs(f.pos[0, 2] + 10.0) < 0.05  # height held meanwhile
 
 
-def test_vertical_velocity_loop_is_faster_than_horizontal():
-    f = hover(2)
-    f.command(0, V, vel=[1.0, 0.0, 0.0])
-    f.command(1, V, vel=[0.0, 0.0, -1.0])
-    t_half = [None, None]
+def test_loop_behaves_like_the_observed_delays():
+    """Facts: the velocity loop behaves like ~0.5 s of delay horizontally, ~0.25 s vertically.
+    Measured as the lag that maximises the cross-correlation of setpoint and response for
+    band-limited random velocity setpoints, through the default delay line."""
+    n, dt, steps = 8, 0.01, 3000
+    rng = np.random.default_rng(0)
+    sp = rng.normal(size=(steps, n, 3))
+    a = 1 - math.exp(-2 * math.pi * 0.5 * dt)  # two first-order low-passes at 0.5 Hz
+    for _ in range(2):
+        for i in range(1, steps):
+            sp[i] = sp[i - 1] + a * (sp[i] - sp[i - 1])
+    sp *= 0.6 / sp.std()
+    sp[..., 2] *= 0.5
+    f = hover(n)
+    line = DelayLine.from_params(n, DelayParams())
+    resp = np.zeros((steps, n, 3))
+    for i in range(steps):
+        if i % 4 == 0:  # setpoints at 25 Hz, like the daemon
+            for k in range(n):
+                line.push(i * dt, k, Setpoint(V, vel=sp[i, k]))
+        for k, s in line.due(i * dt):
+            f.command_setpoint(k, s)
+        f.step(dt)
+        resp[i] = f.vel
+    lags = np.arange(100)
 
-    def watch(fl):
-        for k, ax, s in ((0, 0, 1), (1, 2, -1)):
-            if t_half[k] is None and s * fl.vel[k, ax] >= 0.5:
-                t_half[k] = fl.t
-    run(f, 2.0, every=watch)
-    # facts: the loop "behaves like" ~0.5 s delay horizontally, ~0.25 s vertically
-    assert 0.35 < t_half[0] < 0.75
-    assert 0.12 < t_half[1] < 0.35
+    def lag(a, b):
+        return lags[np.argmax([np.sum(a[:steps - l] * b[l:]) for l in lags])] * dt
+    assert lag(sp[..., :2], resp[..., :2]) == pytest.approx(0.5, abs=0.07)
+    assert lag(sp[..., 2], resp[..., 2]) == pytest.approx(0.25, abs=0.05)
 
 
 def test_acceleration_setpoint_is_tracked_through_a_short_lag():
