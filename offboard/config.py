@@ -34,7 +34,7 @@ SCHEMA_PATH = Path(__file__).with_name("schemas") / "drone-config.schema.json"
 DAEMON_GAINS: dict[str, dict[str, Any]] = {
     "ndo_backstepping": {"k1": 0.6, "k2": 1.5, "r": 4.0, "m1": 1.0, "m2": 1.0, "m3": 1.0, "m4": 1.0,
                          "k_cross": 0.5, "alphadot_tau": 0.3, "filter_cutoff_hz": 2.0,
-                         "observer_arg_limit": 3.0},
+                         "observer_arg_limit": 3.0, "observer_max_substep": 0.02},
     "bearing_pd": {"kp": 1.0, "kd": 1.5, "gdot_tau": 0.3},
 }
 
@@ -94,6 +94,7 @@ class BearingsConfig:
     max_age_s: float = 0.5
     max_future_s: float = 0.2
     gcs_url: str = "udpin://0.0.0.0:14550"
+    share: bool = False  # sitl_camera: also send every other vehicle its bearings (one camera per machine)
 
 
 @dataclass(frozen=True)
@@ -354,26 +355,37 @@ def config_from_dict(data: dict, base_dir: str | Path = ".", source: str = "<mem
 def swarm_documents(formation_path: str | Path, *, port_offset: int = 0, law: str = "ndo_backstepping",
                     setpoint: str = "velocity", rate_hz: float = 50.0, gains: dict | None = None,
                     reference: dict | None = None, on_stop: str = "hold", log_dir: str = "logs",
-                    start_positions: dict | None = None, extra: dict | None = None,
-                    host: str = "127.0.0.1") -> list[dict]:
+                    start_positions: dict | None = None, homes=None, altitude: float = 5.0,
+                    extra: dict | None = None, host: str = "127.0.0.1",
+                    formation_ref: str | None = None) -> list[dict]:
     """Config documents for every agent of a formation flown by the built-in simulator or PX4
     SITL (instance k = agent ids[k]: sysid k+1, link udpin 14540+k+o, bearings 15540+k+o).
 
-    ``start_positions``: {agent id: local NED point} for leaders (e.g. where the formation puts
-    them); ``extra``: sections merged into every document (e.g. {"limits": {...}}).
+    ``start_positions``: {agent id: local NED point} for leaders; or ``homes`` (n, 3): the world
+    NED origin of each vehicle's LOCAL_NED frame (the simulator's ``world.home_ned``), from which
+    each leader's start position is computed as its place in the formation's target shape lifted
+    so that the lowest agent flies at ``altitude``. ``extra``: sections merged into every
+    document (e.g. {"limits": {...}}). ``formation_ref``: the path written into the documents
+    (default: the absolute formation path).
     """
     from .ports import PortPlan
 
     plan = PortPlan(port_offset)
     f = load_formation(formation_path)
+    if homes is not None and start_positions is None:
+        shape = f.embed_3d().to_frame("ned").target()
+        shape[:, 2] += -altitude - shape[:, 2].max()
+        homes = np.asarray(homes, float).reshape(f.n, 3)
+        start_positions = {a: (shape[k] - homes[k]).round(6).tolist() for k, a in enumerate(f.ids) if f.is_leader(a)}
     docs = []
     for k, a in enumerate(f.ids):
         doc: dict = {
             "vehicle": {"id": a, "sysid": k + 1, "url": f"udpin://{host}:{plan.client_offboard(k)}"},
-            "formation": str(Path(formation_path).resolve()),
+            "formation": formation_ref or str(Path(formation_path).resolve()),
             "role": "leader" if f.is_leader(a) else "follower",
             "control": {"law": law, "setpoint": setpoint, "rate_hz": rate_hz, "gains": dict(gains or {})},
             "bearings": {"source": "udp", "host": host, "port": plan.camera(k)},
+            "start": {"altitude": float(altitude)},
             "reference": dict(reference or {"profile": "static"}),
             "on_stop": on_stop,
             "log": {"dir": str(log_dir)},

@@ -47,7 +47,7 @@ def swarm_bearing_error(logs: list[LogData], dt: float = 0.1) -> tuple[np.ndarra
     by_id = {lg.vehicle: lg for lg in logs}
     t0 = max(lg.data["t"][0] for lg in logs)
     t1 = min(lg.data["t"][-1] for lg in logs)
-    grid = np.arange(t0, t1, dt) if t1 > t0 else np.array([t0])
+    grid = np.append(np.arange(t0, t1, dt), t1) if t1 > t0 else np.array([t0])
     per_edge = np.full((len(grid), len(edges)), np.nan)
     for k, (i, j) in enumerate(edges):
         a, b = ids[i], ids[j]

@@ -102,9 +102,11 @@ def saturate(x: np.ndarray, max_norm: float, max_vertical: float) -> np.ndarray:
     (direction kept). x (3,) finite -> (3,)."""
     y = np.array(x, float)
     y[2] = min(max(y[2], -max_vertical), max_vertical)
-    n = float(np.linalg.norm(y))
-    if n > max_norm:
-        y *= max_norm / n
+    big = float(np.max(np.abs(y)))
+    if big > 0:
+        n = float(np.linalg.norm(y / big)) * big  # scaled first: no overflow for huge inputs
+        if n > max_norm:
+            y = (y / big) * (max_norm / (n / big))
     return y
 
 
@@ -112,36 +114,43 @@ def saturate(x: np.ndarray, max_norm: float, max_vertical: float) -> np.ndarray:
 class Envelope:
     limits: Limits = field(default_factory=Limits)
     fence: Geofence = field(default_factory=Geofence)
+    hold_kp: float = 1.0  # 1/s, position feedback of a hold
 
-    def hold(self, position) -> Setpoint:
-        """The defined fallback: a position setpoint at ``position`` (clipped into the fence), or
-        zero velocity when the position itself is unknown/non-finite."""
-        p = np.asarray(position, float) if position is not None else None
-        if p is None or p.shape != (3,) or not np.all(np.isfinite(p)):
+    def hold(self, target, position) -> Setpoint:
+        """The defined hold: a velocity setpoint ``hold_kp * (target - position)`` towards
+        ``target`` (clipped into the fence). A velocity loop with our own position feedback
+        behaves the same on PX4 and on the simulator and goes through the same saturation as
+        everything else. Unknown/non-finite target or position: zero velocity."""
+        t = None if target is None else np.asarray(target, float)
+        p = None if position is None else np.asarray(position, float)
+        if t is None or p is None or t.shape != (3,) or p.shape != (3,) or not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
             return Setpoint.vel(np.zeros(3))
-        return Setpoint.pos(np.clip(p, self.fence.lo(), self.fence.hi()))
+        with np.errstate(over="ignore", invalid="ignore"):
+            d = np.clip(t, self.fence.lo(), self.fence.hi()) - p
+            v = self.hold_kp * d
+        if not np.all(np.isfinite(v)):  # absurd distances: full speed towards the target
+            v = _direction(d) * self.limits.max_speed
+        return Setpoint.vel(v)
 
     def apply(self, sp: Setpoint, position, velocity, hold_position=None) -> tuple[Setpoint, list[str]]:
         """The safe version of ``sp`` given the current ``position``/``velocity`` (3,) NED.
 
         Returns (setpoint, reasons): reasons names every rule that changed something
         ("non-finite", "speed", "accel", "fence-band", "outside-fence"). Non-finite input (in the
-        setpoint) gives ``hold(hold_position or position)``.
+        setpoint) gives ``hold(hold_position or position, position)``.
         """
         reasons: list[str] = []
         p = np.asarray(position, float) if position is not None else np.full(3, np.nan)
         v = np.asarray(velocity, float) if velocity is not None else np.full(3, np.nan)
         if sp.kind not in KINDS or not sp.finite():
             reasons.append("non-finite")
-            sp = self.hold(hold_position if hold_position is not None else p)
+            sp = self.hold(hold_position if hold_position is not None else p, p)
         L, F = self.limits, self.fence
         lo, hi = F.lo(), F.hi()
         p_ok = p.shape == (3,) and bool(np.all(np.isfinite(p)))
         if p_ok and not F.contains(p) and sp.kind != "position":
             target = np.clip(p, lo + F.margin, np.maximum(hi - F.margin, lo + F.margin))
-            d = target - p
-            n = float(np.linalg.norm(d))
-            sp = Setpoint.vel(d / n * F.return_speed if n > 1e-9 else np.zeros(3))
+            sp = Setpoint.vel(_direction(target - p) * F.return_speed)
             reasons.append("outside-fence")
         elif p_ok and sp.kind in ("velocity", "position_velocity", "acceleration"):
             # distance to each wall: outward directions are +axis near hi, -axis near lo
@@ -259,6 +268,17 @@ class Supervisor:
                 f"formation cannot be flown: {n_valid} valid neighbour bearings < min_neighbours {self.min_neighbours}")
             return self.to(now, Mode.HOLD_BEARINGS, f"{what} for {now - self._short_since:.2f} s")
         return None
+
+
+def _direction(d) -> np.ndarray:
+    """Unit vector along d (zeros for a zero or non-finite d), without overflow."""
+    d = np.asarray(d, float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        big = float(np.max(np.abs(d)))
+        if not (np.isfinite(big) and big > 0):
+            return np.zeros(3)
+        u = d / big
+        return u / float(np.linalg.norm(u))
 
 
 def finite_or(x, fallback) -> np.ndarray:

@@ -1,0 +1,18 @@
+# Square agent 2 (leader) on PX4 SITL (SIH instance = agent - 1), bearings from `offboard camera`
+# (the SITL virtual camera, docs/px4-sitl.md). Each instance's home (PX4_HOME_LAT/LON) is its
+# corner of the square on the ground, so a leader's start position is straight above home.
+vehicle: {id: 2, sysid: 2, url: 'udpin://0.0.0.0:14541'}
+formation: square.yaml
+role: leader
+control:
+  law: ndo_backstepping
+  setpoint: velocity
+  rate_hz: 50.0
+  gains: {}
+bearings: {source: udp, host: 0.0.0.0, port: 15541}
+start: {altitude: 5.0}
+reference:
+  profile: static
+  start_position: [0.0, 0.0, -5.0]
+on_stop: hold
+log: {dir: logs}
