@@ -40,7 +40,7 @@ class EstimateParams:
     pos_bias_sigma_m: float = 0.15
     height_extra: float = 3.0
     pos_bias_tau_s: float = 30.0
-    vel_bias_sigma: float = 0.12
+    vel_bias_sigma: float = 0.14
     vel_bias_tau_s: float = 20.0
     pos_noise_m: float = 0.03
     vel_noise: float = 0.05
