@@ -17,7 +17,8 @@ plant: {model: double_integrator, disturbance: {kind: step, t0: 10, value: [1, 1
 laws:                                    # law name -> gains (offboard.control.make_controller)
   ndo_backstepping: {k1: 90, k2: 10, r: 100, m1: 5, m2: 2, m3: 2, m4: 2}
   bearing_pd: {kp: 98.7, kd: 87.4}
-sim: {dt: 1.0e-3, control_period: 1.0e-3, duration: 20, log_interval: 0.01, integrator: rk4}
+sim: {dt: 1.0e-3, control_period: 1.0e-3, duration: 20, log_interval: 0.01, integrator: rk4,
+      alphadot: differentiated}          # or exact: the analytic alpha-dot from true states
 metrics: {windows: [[0, 10], [10, 20]], threshold: 0.01}
 paper: {...}                             # the paper's published numbers for this scenario (free form)
 ```
@@ -39,7 +40,8 @@ from .plants import Plant, build_plant
 LAWS = ("ndo_backstepping", "bearing_pd")
 TOP_KEYS = {"name", "description", "figure", "formation", "leaders", "followers", "plant", "laws",
             "sim", "metrics", "paper", "interpretation"}
-SIM_KEYS = {"dt", "control_period", "duration", "log_interval", "integrator"}
+SIM_KEYS = {"dt", "control_period", "duration", "log_interval", "integrator", "alphadot"}
+ALPHADOTS = ("differentiated", "exact")
 INTEGRATORS = ("rk4", "solve_ivp")
 
 
@@ -60,6 +62,7 @@ class Scenario:
     log_interval: float = 0.01
     integrator: str = "rk4"
     threshold: float = 0.01
+    alphadot: str = "differentiated"
     figure: int | None = None
     description: str = ""
     paper: dict = field(default_factory=dict)
@@ -239,6 +242,10 @@ def load_scenario(path: str | Path) -> Scenario:
     if integrator not in INTEGRATORS:
         raise y.error("sim.integrator", f"must be one of {', '.join(INTEGRATORS)}, got {integrator!r}")
 
+    alphadot = sim.get("alphadot", "differentiated")
+    if alphadot not in ALPHADOTS:
+        raise y.error("sim.alphadot", f"must be one of {', '.join(ALPHADOTS)}, got {alphadot!r}")
+
     met = _mapping(y, "metrics", data.get("metrics", {}), {"windows", "threshold"})
     raw_w = met.get("windows", [[0, duration]])
     if not isinstance(raw_w, list) or not raw_w:
@@ -260,7 +267,7 @@ def load_scenario(path: str | Path) -> Scenario:
     if not isinstance(name, str):
         raise y.error("name", f"must be a string, got {name!r}")
     return Scenario(name, formation, plant, data["plant"], v0, p0, vf, laws, dt, tc, duration,
-                    tuple(windows), log_interval, integrator, threshold, figure,
+                    tuple(windows), log_interval, integrator, threshold, alphadot, figure,
                     str(data.get("description", "")).strip(), paper, str(path))
 
 

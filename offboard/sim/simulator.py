@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..formation import Formation, bearing_error, bearings
+from ..formation import Formation, bearing_error, bearings, project
 from .motion import LeaderVelocity
 from .plants import Plant
 
@@ -82,6 +82,21 @@ def _ivp(plant: Plant, t: float, h: float, p, v, u, method: str, rtol: float, at
     return pp, vv
 
 
+def exact_alphadot(edges, k1: float, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Analytic d/dt of alpha_i = -k1 sum_j P_gij g*_ij from true states (not bearing-only: it
+    needs distances and relative velocities): (B, n, d) -> (B, na, d).
+
+    d/dt(-P_g g*) = gdot (g . g*) + g (gdot . g*), gdot = P_g (v_j - v_i) / |p_j - p_i|.
+    """
+    e, ev = edges.relative_from_states(p, v)
+    dist = np.linalg.norm(e, axis=-1, keepdims=True)
+    g = e / dist
+    gdot = project(g, ev) / dist
+    gs = edges.g_star
+    term = gdot * np.sum(g * gs, axis=-1, keepdims=True) + g * np.sum(gdot * gs, axis=-1, keepdims=True)
+    return k1 * edges.sum_per_agent(term)
+
+
 def _group_layout(groups, n: int, fidx: np.ndarray):
     """Agent pairs ordered by group and reduceat offsets for pairs and for followers."""
     labels = np.zeros(n, int) if groups is None else np.asarray(groups, int)
@@ -107,7 +122,8 @@ def simulate(formation: Formation, plant: Plant, controller, edges, leader_veloc
              positions0: np.ndarray, follower_velocities0: np.ndarray | None = None, *,
              dt: float, duration: float, control_period: float | None = None,
              log_interval: float = 0.01, integrator: str = "rk4", ivp_method: str = "RK45",
-             rtol: float = 1e-9, atol: float = 1e-9, progress=None, groups=None) -> SimResult:
+             rtol: float = 1e-9, atol: float = 1e-9, progress=None, groups=None,
+             alphadot: str = "differentiated") -> SimResult:
     """Run a batch of closed-loop simulations.
 
     ``positions0`` (B, n, d) or (n, d): all agents at t = 0 (leaders' rows give p_l(0));
@@ -116,7 +132,12 @@ def simulate(formation: Formation, plant: Plant, controller, edges, leader_veloc
     with batch shape (B,). ``progress(done, total)`` is called now and then. ``groups`` (n,)
     labels independent sub-formations simulated side by side (the sweep): ``peak_u`` and
     ``min_distance`` are then per group, (B, G), with distances only within a group.
+    ``alphadot="exact"`` hands the NDO law the analytic alpha-dot (``exact_alphadot``) instead of
+    letting it differentiate alpha across steps (the bearing-only default).
     """
+    if alphadot not in ("differentiated", "exact"):
+        raise ValueError(f"alphadot must be 'differentiated' or 'exact', got {alphadot!r}")
+    exact = alphadot == "exact" and hasattr(controller, "virtual_velocity")
     if integrator not in ("rk4", "solve_ivp"):
         raise ValueError(f"integrator must be 'rk4' or 'solve_ivp', got {integrator!r}")
     Tc = dt if control_period is None else control_period
@@ -167,7 +188,9 @@ def simulate(formation: Formation, plant: Plant, controller, edges, leader_veloc
             min_dist = np.fmin(min_dist, np.minimum.reduceat(dist, pair_starts, axis=-1))
             if k < n_ctrl:
                 g, valid = edges.measured_from_positions(p)
-                u = np.asarray(controller.step(Tc, g, valid, vf, leader_velocity.v0(t), leader_velocity.v0_dot(t)))
+                extra = {"alphadot_exact": exact_alphadot(edges, controller.gains.k1, p, v)} if exact else {}
+                u = np.asarray(controller.step(Tc, g, valid, vf, leader_velocity.v0(t), leader_velocity.v0_dot(t),
+                                               **extra))
                 un = np.maximum.reduceat(np.linalg.norm(u, axis=-1), f_starts, axis=-1)
                 peak_u = np.where(np.isfinite(un), np.fmax(peak_u, un), np.inf)
             if k % log_every == 0 or k == n_ctrl:

@@ -175,9 +175,50 @@ def run_sweep(cfg: SweepConfig, cube: Formation, pentagon: Formation, progress_f
                         "final_bearing_error": float(m["final_bearing_error"][b]),
                         "min_distance": float(m["min_distance"][b]),
                         "peak_u": float(m["peak_u"][b]),
+                        "table2": {key: [np.asarray(w[key][b], float).tolist() for w in (w0, w1)]
+                                   for key in TABLE2_KEYS},
                     })
-    return {"config": {k: v for k, v in cfg.__dict__.items()}, "windows": windows,
-            "summary": {law: summarise(r) for law, r in runs.items()}, "runs": runs}
+    out = {"config": {k: v for k, v in cfg.__dict__.items()}, "windows": windows,
+           "summary": {law: summarise(r) for law, r in runs.items()}, "runs": runs}
+    if "ndo_backstepping" in runs and "bearing_pd" in runs:
+        out["table2_ordering"] = {
+            kind: ordering(runs["ndo_backstepping"], runs["bearing_pd"], kind) for kind in ("all", "random", "cube", "pentagon")}
+    return out
+
+
+TABLE2_KEYS = ("rms_velocity_error", "rms_bearing_error", "ct_velocity_error", "ct_bearing_error")
+
+
+def _cells(run: dict):
+    """Table 2's 12 cells of one run: (name, value, lower_is_better_strictly)."""
+    out = []
+    for k, wname in enumerate(("undisturbed", "disturbed")):
+        t = run["table2"]
+        for key in TABLE2_KEYS:
+            vals = t[key][k] if isinstance(t[key][k], list) else [t[key][k]]
+            for a, v in enumerate(vals[:2]):
+                name = f"{key}{'' if len(vals) == 1 else f'[axis {a + 1}]'} {wname}"
+                out.append((name, np.inf if v is None or not np.isfinite(v) else v, not key.startswith("ct")))
+    return out
+
+
+def ordering(proposed: list[dict], pd: list[dict], kind: str = "all") -> dict:
+    """How often the proposed law beats PD in each Table 2 cell (paired runs, same starts).
+    RMS cells: strictly lower; convergence times: no later."""
+    pairs = [(a, b) for a, b in zip(proposed, pd) if kind == "all" or a["kind"] == kind]
+    if not pairs:
+        return {}
+    wins: dict[str, int] = {}
+    every = 0
+    for a, b in pairs:
+        ok_all = True
+        for (name, x, strict), (_, y, _) in zip(_cells(a), _cells(b)):
+            ok = x < y if strict else x <= y
+            wins[name] = wins.get(name, 0) + int(ok)
+            ok_all &= ok
+        every += int(ok_all)
+    n = len(pairs)
+    return {"runs": n, "proposed_wins_every_cell": every / n, "proposed_wins_cell": {k: v / n for k, v in wins.items()}}
 
 
 def _median(xs) -> float | None:
