@@ -19,9 +19,12 @@ import numpy as np
 
 from ..formation import project
 from .edges import EdgeSet
-from .filters import ButterworthFilter, DirtyDerivative, saturate_norm
+from .filters import NYQUIST_FRACTION, ButterworthFilter, DirtyDerivative, saturate_norm
 from .gains import BacksteppingGains
 from .observer import NonlinearDisturbanceObserver
+
+# Spectral radius of the sampled observer (predicted hold, paper m's) reaches 1 near r dt = 1.3.
+OBSERVER_R_DT_MAX = 1.2
 
 
 def bearing_term(edges: EdgeSet, g: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -82,6 +85,20 @@ class NDOBacksteppingController(_Base):
         self.E_hat, self.v_hat = self.observer.E_hat, self.observer.v_hat
         self.saturated = self.alpha_saturated = np.zeros(self.shape[:-1], bool)
         self.n_valid = np.zeros(self.shape[:-1], int)
+
+    def rate_problems(self, dt: float) -> list[str]:
+        """Why these gains should not run at control interval dt (empty: fine). For config checks
+        at start-up (the daemon knows its rate); ``step`` itself never refuses a dt."""
+        gn, out = self.gains, []
+        if gn.observer_hold == "predicted" and gn.r * dt > OBSERVER_R_DT_MAX:
+            out.append(f"observer: r * dt = {gn.r * dt:.3g} > {OBSERVER_R_DT_MAX}: the sampled observer is unstable "
+                       f"at dt = {dt:g} s; use r <= {OBSERVER_R_DT_MAX / dt:.3g}")
+        if gn.filter_cutoff_hz > self.filter.effective_cutoff_hz(dt):
+            out.append(f"filter_cutoff_hz = {gn.filter_cutoff_hz:g} is above {NYQUIST_FRACTION} / dt; "
+                       f"it is clamped to {self.filter.effective_cutoff_hz(dt):.3g} Hz")
+        if gn.alphadot_tau < dt:
+            out.append(f"alphadot_tau = {gn.alphadot_tau:g} s is shorter than dt = {dt:g} s: the derivative rings")
+        return out
 
     def _repair_observer(self, v: np.ndarray) -> None:
         # Protected mode only: a non-finite estimate (e.g. after a NaN velocity) restarts from v.

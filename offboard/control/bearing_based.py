@@ -31,6 +31,9 @@ class BearingBasedReference(_Base):
         self.u = self.u_law = np.zeros(self.shape)
         self.saturated = np.zeros(self.shape[:-1], bool)
 
+    def rate_problems(self, dt: float) -> list[str]:
+        return []
+
     def step(self, dt: float, rel_pos, rel_vel, v0_dot=None, valid=None) -> np.ndarray:
         """rel_pos, rel_vel (..., M, d): p_j - p_i, v_j - v_i per edge -> u (..., na, d)."""
         shape = self.batch_shape + (self.edges.m, self.edges.dim)

@@ -100,8 +100,8 @@ class PDGains:
 class BearingBasedGains:
     """Zhao-Zelazo bearing-based double-integrator law (needs relative positions)."""
 
-    kp: float = 4.0
-    kv: float = 4.0
+    kp: float = 10.0
+    kv: float = 20.0
     max_accel: float | None = None
 
     def __post_init__(self) -> None:

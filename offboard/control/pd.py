@@ -34,6 +34,12 @@ class BearingOnlyPD(_Base):
         self.saturated = np.zeros(self.shape[:-1], bool)
         self.n_valid = np.zeros(self.shape[:-1], int)
 
+    def rate_problems(self, dt: float) -> list[str]:
+        """Why these gains should not run at control interval dt (empty: fine)."""
+        if self.gains.gdot_tau < dt:
+            return [f"gdot_tau = {self.gains.gdot_tau:g} s is shorter than dt = {dt:g} s: the derivative rings"]
+        return []
+
     def step(self, dt: float, g, valid, v=None, v0=None, v0_dot=None) -> np.ndarray:
         """Bearings at time t -> acceleration command u (..., na, d). ``v``, ``v0`` are unused."""
         if not dt > 0:
