@@ -81,10 +81,10 @@ def decode_setpoint(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate
         if g == bits:
             groups.append(None)
         elif g == 0:
-            v = np.asarray(vals, dtype=float)
-            if not np.all(np.isfinite(v)):
+            x, y, z = (float(v) for v in vals)
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
                 return "non-finite setpoint value"
-            groups.append(v)
+            groups.append(np.array((x, y, z)))
         else:
             return f"type_mask {mask}: partial axes not supported"
     pos, vel, acc = groups

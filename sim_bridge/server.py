@@ -114,12 +114,21 @@ class Link(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr) -> None:
         self.counters["datagrams"] += 1
         p = self.parser
-        p.buf = bytearray()
-        p.buf_index = 0
-        p.expected_length = mavlink2.HEADER_LEN_V1 + 2
         try:
-            msgs = p.parse_buffer(data) or []
-            leftover = p.buf_len()
+            if len(data) > 11 and data[0] == 0xFD and len(data) == data[1] + 12 + (13 if data[2] & 1 else 0):
+                # the common case, one whole MAVLink 2 frame: decode it without the byte-wise parser
+                try:
+                    msgs = [p.decode(bytearray(data))]
+                except mavlink2.MAVError:
+                    self.counters["bad_frames"] += 1
+                    return
+                leftover = 0
+            else:
+                p.buf = bytearray()
+                p.buf_index = 0
+                p.expected_length = mavlink2.HEADER_LEN_V1 + 2
+                msgs = p.parse_buffer(data) or []
+                leftover = p.buf_len()
         except Exception as exc:  # never let a datagram take the server down
             self.counters["malformed"] += 1
             log.debug("vehicle %d: unparsable datagram from %s: %s", self.k + 1, addr, exc)
@@ -210,6 +219,8 @@ class SimBridge:
             raise ValueError(f"speed: must be a positive number, got {speed!r}")
         self.formation = formation
         n = formation.n
+        if not 1 <= n <= 250:
+            raise ValueError(f"{formation.source}: {n} vehicles; MAVLink system ids 1..250 allow at most 250")
         self.n = n
         if world is None:
             from sim_bridge.world import WorldConfig
