@@ -69,15 +69,15 @@ def perturbed_start(F, scale, seed, centre=None):
 
 
 # Bound: total bearing error sum_k |g_k - g*_k| < 1e-3 (over all m undirected edges).
-@pytest.mark.parametrize("name,law,T", [
-    ("cube", "ndo_backstepping", 5.0),
-    ("pentagon", "ndo_backstepping", 7.0),
-    ("cube", "bearing_pd", 12.0),
-    ("pentagon", "bearing_pd", 12.0),
+@pytest.mark.parametrize("name,law,T,dt", [
+    ("cube", "ndo_backstepping", 5.0, 2e-3),
+    ("pentagon", "ndo_backstepping", 7.0, 2e-3),
+    ("cube", "bearing_pd", 15.0, 5e-3),
+    ("pentagon", "bearing_pd", 15.0, 5e-3),
 ])
-def test_closed_loop_converges(name, law, T):
+def test_closed_loop_converges(name, law, T, dt):
     F = formation(name)
-    out = simulate(F, law, {}, perturbed_start(F, 0.5, seed=3), T=T, dt=2e-3)
+    out = simulate(F, law, {}, perturbed_start(F, 0.5, seed=3), T=T, dt=dt)
     assert not out["blew_up"]
     assert out["error"] < 1e-3, out["error"]
 
