@@ -177,11 +177,17 @@ class DelayLine:
     most once, only when its effective setpoint changed). ``clear(k)`` drops vehicle k's pending
     setpoints (call it when the vehicle leaves OFFBOARD, so a stale setpoint cannot override HOLD).
     Disabled or zero delay: a pushed setpoint is due at once.
+
+    ``origin_ned`` (n, 3), optional: setpoints are pushed in each vehicle's LOCAL_NED (as received
+    over MAVLink) and released in the physics' world NED: position += origin_ned[k] (the home).
+    ``WorldConfig.make_delay_line()`` passes the homes, so the server must not add them again.
     """
 
-    def __init__(self, n: int, delay_s_xy: float = 0.15, delay_s_z: float = 0.03, enabled: bool = True):
+    def __init__(self, n: int, delay_s_xy: float = 0.15, delay_s_z: float = 0.03, enabled: bool = True,
+                 origin_ned: np.ndarray | None = None):
         DelayParams(enabled, delay_s_xy, delay_s_z)  # validates
         self.n = int(n)
+        self.origin = None if origin_ned is None else np.array(origin_ned, dtype=float).reshape(self.n, 3)
         self.enabled = bool(enabled)
         self.d_xy = float(delay_s_xy) if enabled else 0.0
         self.d_z = float(delay_s_z) if enabled else 0.0
@@ -190,8 +196,8 @@ class DelayLine:
         self._pending: set[int] = set()
 
     @classmethod
-    def from_params(cls, n: int, params: DelayParams) -> "DelayLine":
-        return cls(n, params.delay_s_xy, params.delay_s_z, params.enabled)
+    def from_params(cls, n: int, params: DelayParams, origin_ned: np.ndarray | None = None) -> "DelayLine":
+        return cls(n, params.delay_s_xy, params.delay_s_z, params.enabled, origin_ned)
 
     def push(self, t: float, k: int, sp) -> None:
         if not 0 <= k < self.n:
@@ -225,5 +231,8 @@ class DelayLine:
             # until both parts exist nothing is released: a setpoint missing an axis would free it
             if cur[0] is None or cur[1] is None or (cur[0] is old[0] and cur[1] is old[1]):
                 continue
-            out.append((k, compose(cur[0][1], cur[1][1])))
+            sp = compose(cur[0][1], cur[1][1])
+            if self.origin is not None and sp.pos is not None:
+                sp = Setpoint(sp.kind, sp.pos + self.origin[k], sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+            out.append((k, sp))
         return out

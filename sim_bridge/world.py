@@ -255,8 +255,9 @@ class WorldConfig:
         return fleet, est
 
     def make_delay_line(self):
+        """DelayLine taking LOCAL_NED setpoints and releasing world-NED ones (homes added)."""
         from sim_bridge.estimator import DelayLine
-        return DelayLine.from_params(self.n, self.delay)
+        return DelayLine.from_params(self.n, self.delay, origin_ned=self.home_ned)
 
     def make_camera(self, formation: Formation, rng: np.random.Generator | None = None):
         from sim_bridge.camera import Camera

@@ -410,6 +410,19 @@ def test_delay_line_disabled_is_immediate_and_composition_keeps_axes():
     np.testing.assert_allclose(sp.acc, [np.nan, np.nan, -1.0])
 
 
+def test_delay_line_converts_local_positions_to_world():
+    f = load_formation(f"{FORMATIONS}/pentagon.yaml")
+    w = WorldConfig.default(f)
+    line = w.make_delay_line()
+    k = 2
+    assert np.any(w.home_ned[k] != 0)
+    line.push(0.0, k, Setpoint(P, pos=np.array([1.0, 2.0, -4.0]), vel=np.array([0.5, 0.0, 0.0])))
+    (kk, sp), = line.due(1.0)
+    np.testing.assert_allclose(sp.pos, w.home_ned[k] + [1.0, 2.0, -4.0])
+    np.testing.assert_allclose(sp.vel, [0.5, 0.0, 0.0])  # velocities are frame-free
+    np.testing.assert_allclose(w.to_local(w.home_ned)[k], 0.0)
+
+
 def test_delay_line_in_the_loop_shifts_the_response():
     def t_cross(delay):
         f = hover()
