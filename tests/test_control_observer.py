@@ -127,3 +127,13 @@ def test_dirty_derivative_of_ramp_and_restart():
     assert np.allclose(out[-1], [2.0, -1.0], atol=1e-9)  # exact on ramps after the transient
     y = d.step(dt, np.array([100.0, 100.0]), restart=np.array([True, False]))
     assert y[0] == 0.0 and y[1] > 1000  # restarted element ignores the jump; the other does not
+
+
+def test_butterworth_step_equals_scipy_sosfilt():
+    # The per-sample recursion is sosfilt's (transposed direct form II, same zi layout).
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(500, 4))
+    filt = ButterworthFilter(4, 30.0, (4,))
+    y = np.array([filt.step(1e-3, xi).copy() for xi in x])
+    ref = signal.sosfilt(filt.design(1e-3), x, axis=0)
+    assert np.max(np.abs(y - ref)) < 1e-12
