@@ -13,7 +13,7 @@ Scenario YAML (every field optional; unknown fields are errors):
 seed: 1                                   # RNG seed for estimate errors, camera noise, gusts
 origin: {lat: 47.397742, lon: 8.545594, alt: 488.0}   # PX4 SITL's default home
 spawn:
-  airborne: false                         # true: armed and holding at the spawn position
+  airborne: false                         # true: armed and holding at the spawn position; or {id: bool}
   shape: target                           # target | nominal | positions
   positions: {1: [0, 0, 0], 2: [0, 3, 0]} # shape: positions (in `frame`)
   frame: ned                              # frame of `positions`: ned | enu
@@ -387,9 +387,15 @@ def _load(path, formation: Formation) -> WorldConfig:
             raise y.error(f"origin.{k}", f"must be a number in [-{lim}, {lim}], got {v!r}")
     # spawn
     sp = _mapping(y, "spawn", data.get("spawn"), SPAWN_KEYS)
-    airborne = sp.get("airborne", False)
-    if not isinstance(airborne, bool):
-        raise y.error("spawn.airborne", f"must be true or false, got {airborne!r}")
+    air_raw = sp.get("airborne", False)
+    if isinstance(air_raw, bool):
+        air = np.full(len(ids), air_raw)
+    else:
+        am = _per_agent(y, "spawn.airborne", air_raw, ids)
+        for a, v in am.items():
+            if not isinstance(v, bool):
+                raise y.error(f"spawn.airborne.{a}", f"must be true or false, got {v!r}")
+        air = np.array([am.get(a, False) for a in ids])
     shape_kind = sp.get("shape", "positions" if "positions" in sp else "target")
     if shape_kind not in ("target", "nominal", "positions"):
         raise y.error("spawn.shape", f"must be target, nominal or positions, got {shape_kind!r}")
@@ -408,8 +414,7 @@ def _load(path, formation: Formation) -> WorldConfig:
         spawn = np.array([_vec3(y, f"spawn.positions.{a}", pos[a]) for a in ids])
         if frame == "enu":
             spawn = spawn[:, [1, 0, 2]] * np.array([1.0, 1.0, -1.0])
-        if not airborne:
-            spawn[:, 2] = 0.0
+        spawn[~air, 2] = 0.0
     else:
         if "positions" in sp:
             raise y.error("spawn.positions", f"only with shape: positions (shape is {shape_kind})")
@@ -417,8 +422,8 @@ def _load(path, formation: Formation) -> WorldConfig:
             shape = shape_ned(formation, shape_kind)
         except FormationError as exc:
             raise y.error("spawn.shape", str(exc)) from None
-        spawn = (airborne_layout(shape, sp.get("altitude_m", 5.0)) if airborne
-                 else ground_layout(shape, sp.get("spacing_m", 2.0)))
+        spawn = np.where(air[:, None], airborne_layout(shape, sp.get("altitude_m", 5.0)),
+                         ground_layout(shape, sp.get("spacing_m", 2.0)))
     spawn = spawn + offset
     yaw_raw = sp.get("yaw_deg", 0.0)
     if _is_num(yaw_raw):
@@ -455,7 +460,7 @@ def _load(path, formation: Formation) -> WorldConfig:
             raise ConfigError(str(exc)) from None
         specs[formation.index(a)] = spec
     try:
-        return WorldConfig(ids=ids, spawn=_tuple3(spawn), airborne=(airborne,) * len(ids), yaw=yaw,
+        return WorldConfig(ids=ids, spawn=_tuple3(spawn), airborne=tuple(bool(a) for a in air), yaw=yaw,
                            origin_lat_deg=float(lat), origin_lon_deg=float(lon), origin_alt_m=float(alt),
                            limits=limits, estimate=estimate, delay=delay, camera=camera, wind=wind,
                            plant_specs=tuple(specs), seed=seed, source=y.path)

@@ -489,12 +489,24 @@ def test_world_yaml_loads_and_errors_name_file_line_field(tmp_path):
     assert specs[1] is None and specs[3] is None and specs[4] == {"model": "double_integrator"}
     fleet, _ = w.make_fleet()
     assert fleet.plants[w.ids.index(4)] is fleet.plants[w.ids.index(5)]  # shared -> one batched call
+    mixed = tmp_path / "mixed.yaml"
+    mixed.write_text("spawn:\n  shape: positions\n  airborne: {3: true}\n  positions: {1: [0, 0, 0], 2: [0, 3, 0], "
+                     "3: [3, 0, -4], 4: [3, 3, 0], 5: [6, 0, 0], 6: [6, 3, 0]}\n")
+    m = WorldConfig.from_yaml(mixed, f)
+    assert m.airborne == (False, False, True, False, False, False) and m.spawn_ned[2, 2] == -4.0
+    fleet, _ = m.make_fleet()
+    assert list(fleet.landed) == [True, True, False, True, True, True]
     bad = tmp_path / "bad.yaml"
     for text, where in [("camera:\n  noise_deg: -1\n", r"bad.yaml:2: camera.noise_deg"),
                         ("spawn:\n  shape: circle\n", r"bad.yaml:2: spawn.shape"),
                         ("limits:\n  mpc_xy_vel_max: fast\n", r"bad.yaml:2: limits.mpc_xy_vel_max"),
                         ("wind: {gust_sigma: 1}\nestimate:\n  bogus: 1\n", r"bad.yaml:3: estimate.bogus"),
                         ("plants:\n  9: none\n", r"bad.yaml:2: plants.9"),
+                        ("spawn:\n  airborne: {1: yes please}\n", r"bad.yaml:2: spawn.airborne.1"),
+                        ("spawn:\n  airborne: true\n  offset: [0, 0, 9]\n",
+                         r"bad.yaml:1: spawn: vehicle 1: airborne spawn must be above the ground"),
+                        ("spawn:\n  shape: positions\n  airborne: true\n  positions: {1: [0, 0, 0]}\n",
+                         r"bad.yaml:4: spawn.positions: missing agents"),
                         ("plant:\n  model: paper\n  b: sideways\n", r"bad.yaml:3: plant.b")]:
         bad.write_text(text)
         with pytest.raises(ConfigError, match=where):
