@@ -239,6 +239,7 @@ class SimBridge:
         self.steps = 0
         self.max_lag_s = 0.0  # worst lag behind the real-time schedule (s of wall time)
         self.busy_s = 0.0     # wall time spent stepping (physics, timers, telemetry, camera)
+        self.stalls = 0       # times the clock fell > 0.2 s sim behind and was re-based
         self._build(estimate_error, delay, camera, seed)
         self.links: list[list[Link]] = []
         self._task: asyncio.Task | None = None
@@ -362,10 +363,17 @@ class SimBridge:
         loop = asyncio.get_running_loop()
         wall0 = loop.time()
         budget = 0.003  # s of stepping per loop iteration before yielding to the datagram handlers
+        max_backlog = max(1, int(round(0.2 / self.dt)))  # sim steps
         while True:
             now = loop.time()
             target = int((now - wall0) * self.speed / self.dt)
             self.max_lag_s = max(self.max_lag_s, (target - self.steps - 1) * self.dt / self.speed)
+            if target - self.steps > max_backlog:
+                # stalled (process descheduled, CPU-bound): let sim time fall behind instead of
+                # jumping ahead in one burst, which would look to clients like a setpoint gap
+                wall0 += (target - self.steps - max_backlog) * self.dt / self.speed
+                target = self.steps + max_backlog
+                self.stalls += 1
             while self.steps < target:
                 self._step()
                 if loop.time() - now > budget:

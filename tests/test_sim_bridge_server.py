@@ -407,3 +407,39 @@ async def test_several_vehicles_fly_independently(tmp_path, port_plan):
                 t.cancel()
             for c in clients:
                 c.close()
+
+
+async def test_camera_datagrams_and_truthful_telemetry_without_estimate_error(tmp_path, port_plan):
+    from offboard.bearings.wire import decode
+    f = trio(tmp_path)
+    cams = []
+    for k in range(3):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", port_plan.camera(k)))
+        s.setblocking(False)
+        cams.append(s)
+    try:
+        async with SimBridge(f, None, port_plan, speed=2.0, estimate_error=False, delay=False) as sim:
+            c = Client(port_plan.client_offboard(2))
+            try:
+                await c.connect()
+                await sim.wait_sim(1.0)
+                lp = await c.wait_type("LOCAL_POSITION_NED", 2)
+                truth = sim.fleet.pos[2] - sim.world.home_ned[2]
+                assert abs(lp.x - truth[0]) < 1e-3 and abs(lp.y - truth[1]) < 1e-3 and abs(lp.z - truth[2]) < 1e-3
+            finally:
+                c.close()
+        for k, s in enumerate(cams):
+            frames = []
+            while True:
+                try:
+                    frames.append(decode(s.recv(65536)))
+                except BlockingIOError:
+                    break
+            assert len(frames) >= 10  # ~30 Hz for > 1 s of sim time
+            ms = frames[-1]
+            assert ms and {m.observer for m in ms} == {f.ids[k]}
+            assert {m.neighbour for m in ms} == set(f.neighbours(f.ids[k]))
+    finally:
+        for s in cams:
+            s.close()
