@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 G = 9.80665  # m/s^2, +z (down) in NED
+PLANT_ACC_MAX = 100.0  # m/s^2 per axis: plant accelerations are clipped (non-finite -> the thrust alone)
 
 
 @dataclass(frozen=True)
@@ -216,6 +217,7 @@ class Fleet:
         self._plant_groups = [(self.plants[ks[0]], np.array(ks)) for ks in groups.values()]
         self.estimator = estimator
         self.wind = wind
+        self.plant_faults = 0  # plant evaluations that returned non-finite accelerations
         # setpoint state (world NED, NaN = not controlled)
         self.kind = np.full(self.n, int(SetpointKind.NONE))
         self.task = np.full(self.n, int(Task.HOLD))
@@ -427,7 +429,13 @@ class Fleet:
             on = flying[ks]
             if on.any():
                 ks = ks[on]
-                a[ks] = plant.acceleration(self.t, self.pos[ks], self.vel[ks], self._a_thr[ks])
+                pa = np.asarray(plant.acceleration(self.t, self.pos[ks], self.vel[ks], self._a_thr[ks]), dtype=float)
+                # a plant that blows up (the paper's f grows with |p|) must not poison the state
+                bad = ~np.isfinite(pa)
+                if bad.any():
+                    self.plant_faults += int(bad.any(axis=-1).sum())
+                    pa = np.where(bad, self._a_thr[ks], pa)
+                a[ks] = np.clip(pa, -PLANT_ACC_MAX, PLANT_ACC_MAX)
         a += drag
         # integrate the airborne ones (semi-implicit Euler); the ones on the ground stay put
         air = airborne[:, None]

@@ -294,6 +294,17 @@ def test_plant_terms_act_through_the_loop():
     np.testing.assert_allclose(f.pos[0], target, atol=0.05)
 
 
+def test_a_plant_that_blows_up_does_not_poison_the_state():
+    class Broken:
+        def acceleration(self, t, p, v, u):
+            return np.where(t > 0.1, np.nan, 1e9) * np.ones_like(u)
+    f = hover(2, plants=[Broken(), None])
+    f.hold(0)
+    run(f, 0.5, dt=0.01)
+    assert np.all(np.isfinite(f.pos)) and np.all(np.isfinite(f.vel)) and f.plant_faults > 0
+    assert np.all(np.abs(f.acc[0]) <= 100.0 + 1e-9 + f.limits.drag_per_s * np.abs(f.vel[0]))
+
+
 def test_vectorised_step_equals_per_vehicle_steps():
     rng = np.random.default_rng(3)
     n = 6
