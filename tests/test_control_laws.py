@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from offboard.control import (BacksteppingGains, BearingBasedReference, BearingOnlyPD, EdgeSet,
                               NDOBacksteppingController, PDGains, bearing_term, make_controller)
-from offboard.formation import bearings, make_formation, projections
+from offboard.formation import FormationError, bearings, make_formation, projections
 from offboard.formation_file import load_formation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,8 +49,11 @@ def random_formation(draw):
     dmin = min(np.linalg.norm(nominal[i] - nominal[j]) for i in range(n) for j in range(i))
     assume(dmin > 0.5)
     edges = [(i + 1, j + 1) for i in range(n) for j in range(i + 1, n)]  # complete graph
-    F = make_formation("rand", range(1, n + 1), [1, 2], edges, None, "enu", nominal_positions=nominal,
-                       leader_positions=nominal[:2])
+    try:
+        F = make_formation("rand", range(1, n + 1), [1, 2], edges, None, "enu", nominal_positions=nominal,
+                           leader_positions=nominal[:2])
+    except FormationError:  # a degenerate draw (e.g. collinear points: target not unique)
+        assume(False)
     p = nominal.copy()
     p[2:] = rng.uniform(-6, 6, (n - 2, d))
     dmin = min(np.linalg.norm(p[i] - p[j]) for i in range(n) for j in range(i))
