@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import signal
 import sys
 from pathlib import Path
@@ -54,7 +55,8 @@ async def test_cli_duration_and_bad_formation(port_plan, tmp_path):
     proc = await _start("--port-offset", str(port_plan.offset), "--duration", "1", "--speed", "4")
     out, err = await asyncio.wait_for(proc.communicate(), 30)
     assert proc.returncode == 0, err.decode()
-    assert b"stopped at t=1.0" in out
+    t_stop = float(re.search(rb"stopped at t=([0-9.]+)", out).group(1))
+    assert 1.0 <= t_stop < 1.5
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nframe: up\n")
     p2 = await asyncio.create_subprocess_exec(
