@@ -17,6 +17,6 @@ plant:
   disturbance: none
 laws:
   ndo_backstepping: {k1: 90, k2: 10, r: 100, m1: 5, m2: 2, m3: 2, m4: 2}
-# stiff after the switch: RK4 needs dt <= 1e-4 (paper-reading notes; checked in docs/reproduction.md)
-sim: {dt: 1.0e-4, duration: 20, log_interval: 0.01}
+# dt = 1e-3 suffices with the controller's predicted-hold observer (dt study in docs/reproduction.md)
+sim: {dt: 1.0e-3, duration: 20, log_interval: 0.01}
 metrics: {windows: [[0, 10], [10, 20]], threshold: 0.01}
