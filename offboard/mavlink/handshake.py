@@ -74,6 +74,9 @@ async def enter_offboard(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint
             current["fn"] = setpoint_fn
             sent0 = counts["sent"]
             await asyncio.sleep(proof_of_life_s)
+            if stream.done():  # setpoint_fn raised something other than SetpointError
+                raise HandshakeError(f"sysid {sysid}: setpoint stream died: {stream.exception()!r}") \
+                    from stream.exception()
             no_stream = counts["sent"] == sent0
             if no_stream:
                 log.warning("sysid %s: no setpoint streamed for %.1f s before requesting OFFBOARD/arming",
@@ -108,6 +111,8 @@ async def enter_offboard(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint
         try:
             await stream
         except asyncio.CancelledError:
+            pass
+        except Exception:  # already reported as HandshakeError above
             pass
 
 

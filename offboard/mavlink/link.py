@@ -12,6 +12,7 @@ import errno
 import hashlib
 import logging
 import os
+import socket
 import time
 from collections.abc import AsyncIterator, Iterable
 
@@ -184,6 +185,12 @@ class MavlinkLink:
         else:
             link._transport, _ = await loop.create_datagram_endpoint(
                 lambda: _Datagrams(link), local_addr=("0.0.0.0", ep.local_port))
+        if link._transport is not None:  # a telemetry burst must not overflow the default ~200 kB
+            sock = link._transport.get_extra_info("socket")
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            except (OSError, AttributeError):
+                pass
         return link
 
     async def close(self) -> None:

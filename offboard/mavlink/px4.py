@@ -178,6 +178,7 @@ class VehicleState:
     landed_state: int = 0  # MAV_LANDED_STATE
     home: tuple | None = None  # (lat deg, lon deg, alt m, x, y, z local NED)
     statustext: deque = field(default_factory=lambda: deque(maxlen=20))  # (time, severity, text)
+    _quaternion_time: float = field(default=float("nan"), repr=False)
 
     @property
     def landed(self) -> str:
@@ -207,11 +208,12 @@ class VehicleState:
             self.position_time = t
         elif name == "ATTITUDE_QUATERNION":
             self.attitude = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-            self.attitude_time = t
+            self.attitude_time = self._quaternion_time = t
             self.attitude_history.add(t, self.attitude)
-        elif name == "ATTITUDE" and not t - self.attitude_time < 0.5:
+        elif name == "ATTITUDE" and not t - self._quaternion_time < 0.5:
             # only when no ATTITUDE_QUATERNION is coming (PX4 sends both)
             self.attitude = euler_to_quaternion(msg.roll, msg.pitch, msg.yaw)
+            self.attitude_time = t
             self.attitude_history.add(t, self.attitude)
         elif name == "GLOBAL_POSITION_INT":
             self.global_position = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.relative_alt * 1e-3)
@@ -372,7 +374,7 @@ class PX4Vehicle:
         """Request a PX4 mode and return True once HEARTBEAT shows it (never trusts the ACK alone)."""
         if name not in SETTABLE_MODES:
             raise ValueError(f"set_mode: {name!r} is not one of {', '.join(SETTABLE_MODES)}")
-        if self.state.mode == name:
+        if self.state.mode == name and self.state.heartbeat_age() < 2.5:
             return True
         main, sub = MODES[name]
         if not await self._command_ok(f"DO_SET_MODE {name}", mavlink2.MAV_CMD_DO_SET_MODE,
@@ -387,7 +389,7 @@ class PX4Vehicle:
 
     async def _arm_disarm(self, arm: bool, force: bool, confirm_timeout: float) -> bool:
         what = "ARM" if arm else "DISARM"
-        if self.state.armed == arm and self.state.heartbeats:
+        if self.state.armed == arm and self.state.heartbeat_age() < 2.5:
             return True
         if not await self._command_ok(what, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
                                       21196.0 if force else 0.0):
