@@ -104,3 +104,74 @@ def test_attitude_history_takes_the_short_arc():
     q = h.at(0.05)
     yaw = 2 * math.atan2(q[3], q[0])
     assert abs(abs(yaw) - math.pi) < 0.01
+
+
+# ----- command_long against a real pymavlink peer over UDP -----
+import asyncio  # noqa: E402
+
+from offboard.mavlink.link import MavlinkLink  # noqa: E402
+
+
+async def _pair(port_plan, respond):
+    client = await MavlinkLink.open(f"udpin://127.0.0.1:{port_plan.client_offboard(0)}")
+    peer = await MavlinkLink.open(
+        f"udpout://127.0.0.1:{port_plan.client_offboard(0)}?bind={port_plan.vehicle_offboard(0)}",
+        source_system=1, source_component=1)
+    seen = []
+
+    def on(m):
+        if m.get_type() == "COMMAND_LONG":
+            seen.append(m.confirmation)
+            for result in respond(m, len(seen)):
+                peer.send(peer.mav.command_ack_encode(m.command, result))
+
+    peer.add_listener(on)
+    peer.send(peer.mav.heartbeat_encode(2, 12, 29, 50593792, 3))
+    v = px4.PX4Vehicle(client, 1)
+    await v.wait_heartbeat(2.0)
+    return v, client, peer, seen
+
+
+async def test_command_retries_with_confirmation_then_times_out(port_plan):
+    v, client, peer, seen = await _pair(port_plan, lambda m, n: [])
+    try:
+        with pytest.raises(px4.CommandTimeout, match="no COMMAND_ACK for COMPONENT_ARM_DISARM after 3 attempts"):
+            await v.command_long(400, 1, timeout=0.1, retries=2)
+        assert seen == [0, 1, 2]
+        assert not await v.arm(timeout=0.05)
+        assert "no COMMAND_ACK" in v.last_error
+    finally:
+        await client.close()
+        await peer.close()
+
+
+async def test_lost_ack_retry_duplicates_and_in_progress(port_plan):
+    # 1st attempt unanswered, 2nd answered IN_PROGRESS then ACCEPTED twice (PX4 duplicates ACKs)
+    def respond(m, n):
+        if m.command == 400:
+            return [] if n == 1 else [mavlink2.MAV_RESULT_IN_PROGRESS, 0, 0]
+        return [mavlink2.MAV_RESULT_DENIED]
+
+    v, client, peer, seen = await _pair(port_plan, respond)
+    try:
+        assert await v.command_long(400, 1, timeout=0.2, retries=3) == 0
+        assert seen == [0, 1]
+        assert await v.command_long(176, 1, 6, 0, timeout=0.2) == mavlink2.MAV_RESULT_DENIED
+        assert not await v.set_mode("OFFBOARD", timeout=0.2)
+        assert v.last_error == "sysid 1: DO_SET_MODE OFFBOARD refused: DENIED"
+    finally:
+        await client.close()
+        await peer.close()
+
+
+async def test_a_broken_listener_is_counted_and_the_link_keeps_working(port_plan):
+    v, client, peer, _ = await _pair(port_plan, lambda m, n: [0])
+    try:
+        def broken(m):
+            raise RuntimeError("bug in a listener")
+        client.add_listener(broken)
+        assert await v.command_long(400, 1, timeout=0.5) == 0
+        assert client.stats["listener_errors"] >= 1
+    finally:
+        await client.close()
+        await peer.close()

@@ -370,7 +370,7 @@ class PX4Vehicle:
             return False
         return True
 
-    async def set_mode(self, name: str, confirm_timeout: float = 3.0) -> bool:
+    async def set_mode(self, name: str, confirm_timeout: float = 3.0, timeout: float = 1.0) -> bool:
         """Request a PX4 mode and return True once HEARTBEAT shows it (never trusts the ACK alone)."""
         if name not in SETTABLE_MODES:
             raise ValueError(f"set_mode: {name!r} is not one of {', '.join(SETTABLE_MODES)}")
@@ -378,7 +378,7 @@ class PX4Vehicle:
             return True
         main, sub = MODES[name]
         if not await self._command_ok(f"DO_SET_MODE {name}", mavlink2.MAV_CMD_DO_SET_MODE,
-                                      mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub):
+                                      mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, timeout=timeout):
             return False
         if await self.wait_until(lambda s: s.mode == name, confirm_timeout):
             return True
@@ -387,28 +387,28 @@ class PX4Vehicle:
                            f"(still {self.state.mode} after {confirm_timeout:.1f} s):{hint}")
         return False
 
-    async def _arm_disarm(self, arm: bool, force: bool, confirm_timeout: float) -> bool:
+    async def _arm_disarm(self, arm: bool, force: bool, confirm_timeout: float, timeout: float) -> bool:
         what = "ARM" if arm else "DISARM"
         if self.state.armed == arm and self.state.heartbeat_age() < 2.5:
             return True
         if not await self._command_ok(what, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
-                                      21196.0 if force else 0.0):
+                                      21196.0 if force else 0.0, timeout=timeout):
             return False
         if await self.wait_until(lambda s: s.armed == arm, confirm_timeout):
             return True
         self.last_error = f"sysid {self.target_system}: {what} ACKed but HEARTBEAT still says armed={not arm}"
         return False
 
-    async def arm(self, force: bool = False, confirm_timeout: float = 2.0) -> bool:
-        return await self._arm_disarm(True, force, confirm_timeout)
+    async def arm(self, force: bool = False, confirm_timeout: float = 2.0, timeout: float = 1.0) -> bool:
+        return await self._arm_disarm(True, force, confirm_timeout, timeout)
 
-    async def disarm(self, force: bool = False, confirm_timeout: float = 2.0) -> bool:
-        return await self._arm_disarm(False, force, confirm_timeout)
+    async def disarm(self, force: bool = False, confirm_timeout: float = 2.0, timeout: float = 1.0) -> bool:
+        return await self._arm_disarm(False, force, confirm_timeout, timeout)
 
-    async def land(self, confirm_timeout: float = 3.0) -> bool:
+    async def land(self, confirm_timeout: float = 3.0, timeout: float = 1.0) -> bool:
         """MAV_CMD_NAV_LAND here (accepted in OFFBOARD): True once HEARTBEAT shows LAND."""
         if not await self._command_ok("NAV_LAND", mavlink2.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan,
-                                      math.nan, math.nan, math.nan):
+                                      math.nan, math.nan, math.nan, timeout=timeout):
             return False
         return await self.wait_until(lambda s: s.mode == "LAND" or not s.armed, confirm_timeout)
 
