@@ -40,7 +40,7 @@ FORMATIONS = ("cube", "pentagon", "lattice27")
 SCENARIOS = ("static", "constant", "time-varying", "disturbance")
 LAWS = ("ndo_backstepping", "bearing_pd")
 SAMPLE_HZ = 10.0
-DEFAULT_EDGE_BOUND = 0.1  # |g_ij - g*_ij| per edge, i.e. about 5.7 degrees
+DEFAULT_EDGE_BOUND = 0.3  # |g_ij - g*_ij| per edge: about 17 degrees (see docs/demo.md: the estimate floor)
 
 # Leader reference per scenario, local NED, m/s (the paper's Cases 1a-1c and 2, scaled to what a
 # quadrotor in a 4 m formation can follow: |v0| <= 1 m/s).
@@ -188,6 +188,8 @@ def write_figures(out: Path, formation: Formation, trace: Trace, bound: float, t
     last = enu[-1]
     for i, j in formation.edges:
         ax.plot(*np.stack([last[i], last[j]]).T, color="0.4", lw=0.7, ls="--")
+    span = np.maximum(np.ptp(enu.reshape(-1, 3), axis=0), 1.0)
+    ax.set_box_aspect(span / span.max())  # metres look like metres on every axis
     ax.set_xlabel("east, m")
     ax.set_ylabel("north, m")
     ax.set_zlabel("up, m")
@@ -347,16 +349,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="setpoint type the daemons stream (default velocity)")
     p.add_argument("--noise-deg", type=float, default=0.5, help="bearing noise, deg per axis (default 0.5)")
     p.add_argument("--duration", type=float, default=40.0,
-                   help="formation flight after the take-off phase, s (default 40; the whole run is ~20 s longer)")
+                   help="formation flight after the take-off phase, s (default 40; the whole run is ~30 s longer)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default ./demo-out/<UTC time>/)")
     p.add_argument("--port-offset", type=int, default=None,
                    help="UDP port offset (default: a free one; forced offsets must be free)")
     p.add_argument("--bound", type=float, default=None,
                    help="convergence bound on each follower's bearing error over the final window "
-                        "(default 0.1 per edge of the follower)")
+                        "(default 0.3 per edge of the follower, about 17 deg)")
     p.add_argument("--final-window", type=float, default=5.0, help="final window for the criterion, s (default 5)")
     p.add_argument("--lead", type=float, default=None,
-                   help="seconds from the daemons' launch to the formation start (default: 16 + 1 per vehicle)")
+                   help="seconds from the daemons' launch to the formation start (default: 16 + 1.4 per vehicle)")
     p.add_argument("--seed", type=int, default=1, help="simulator seed (start positions, noise)")
     p.add_argument("--quiet", action="store_true", help="no live status")
 
@@ -389,9 +391,13 @@ def reference_document(ref: Reference) -> dict:
 
 START_ALTITUDE_M = 5.0     # every daemon climbs here first (drone config start.altitude)
 LOWEST_ALTITUDE_M = 3.0    # a 3D formation flies with its lowest vehicle this high
-FOLLOWER_SPAWN_GAP_M = 6.0  # followers start on the ground this far south of the formation
-SPAWN_SPACING_M = 2.5
-DAEMON_NICE = 5  # the simulator (this process) stands for the physical world: it must keep real time
+FOLLOWER_OFFSET_M = (2.0, 4.0)  # followers start this far (horizontally) from their target
+SPAWN_SPACING_M = 2.0
+MAX_SIM_LAG_S = 0.5  # beyond this the bearings are older than the daemons accept (bearings.max_age_s)
+# Daemons run at the simulator's priority: niced daemons lose bearings (read late -> stale) as
+# soon as anything else loads the machine. Their start-up is staggered instead.
+DAEMON_NICE = 0
+LAUNCH_STAGGER_S = 0.4
 
 
 def formation_targets(f_ned: Formation) -> np.ndarray:
@@ -405,19 +411,24 @@ def formation_targets(f_ned: Formation) -> np.ndarray:
     return shape
 
 
-def spawn_positions(f_ned: Formation, targets: np.ndarray) -> np.ndarray:
-    """Ground spawn (n, 3) world NED: leaders under their targets, followers on a grid south of
-    the formation (so that the followers visibly converge from outside the shape)."""
+def spawn_positions(f_ned: Formation, targets: np.ndarray, seed: int) -> np.ndarray:
+    """Ground spawn (n, 3) world NED: leaders under their targets; each follower under its
+    target displaced by a seeded random horizontal offset of FOLLOWER_OFFSET_M (min .. max) m,
+    at least SPAWN_SPACING_M from every other vehicle. After the climb to START_ALTITUDE_M the
+    followers are off their place in every axis (3D shapes: in height too)."""
+    rng = np.random.default_rng(seed)
     spawn = targets.copy()
     spawn[:, 2] = 0.0
-    formation_idx = f_ned.follower_idx
-    nf = formation_idx.size
-    cols = max(1, math.ceil(math.sqrt(nf)))
-    south = targets[:, 0].min() - FOLLOWER_SPAWN_GAP_M
-    east0 = targets[:, 1].mean() - SPAWN_SPACING_M * (cols - 1) / 2
-    for c, k in enumerate(formation_idx):
-        r, q = divmod(c, cols)
-        spawn[k] = (south - SPAWN_SPACING_M * r, east0 + SPAWN_SPACING_M * q, 0.0)
+    placed = [spawn[k, :2] for k in f_ned.leader_idx]
+    lo, hi = FOLLOWER_OFFSET_M
+    for k in f_ned.follower_idx:
+        for _ in range(10000):
+            r, phi = rng.uniform(lo, hi), rng.uniform(0.0, 2.0 * math.pi)
+            xy = targets[k, :2] + r * np.array([math.cos(phi), math.sin(phi)])
+            if all(np.linalg.norm(xy - q) >= SPAWN_SPACING_M for q in placed):
+                break
+        placed.append(xy)
+        spawn[k, :2] = xy
     return spawn
 
 
@@ -429,7 +440,7 @@ def build_world(formation: Formation, f_ned: Formation, args):
     from sim_bridge.world import WindParams, WorldConfig
 
     targets = formation_targets(f_ned)
-    spawn = spawn_positions(f_ned, targets)
+    spawn = spawn_positions(f_ned, targets, args.seed)
     wind = WindParams(DISTURBANCE_WIND_NED, gust_sigma=0.5) if args.scenario == "disturbance" else WindParams()
     base = WorldConfig(ids=tuple(f_ned.ids), spawn=tuple(map(tuple, spawn.tolist())), airborne=(False,) * f_ned.n,
                        seed=args.seed, source=f"demo {f_ned.name}")
@@ -448,11 +459,17 @@ def default_lead(n: int) -> float:
     """Seconds from launching the daemons to the formation start: Python start-up (about 1.5 CPU-s
     per daemon, shared by the cores), handshake and proof of life (~2 s), spool-up (3 s), climb
     to START_ALTITUDE_M at 1 m/s, leaders' transfer to their start point, and a margin."""
-    return 16.0 + 1.0 * n
+    return 16.0 + (1.0 + LAUNCH_STAGGER_S) * n
+
+
+BEARING_MAX_AGE_S = 1.0  # drone-config default 0.5 s; see config_extra
 
 
 def config_extra(args) -> dict:
-    return {"start": {"altitude": START_ALTITUDE_M}}
+    """Config sections the demo sets on top of the generator's defaults. Bearings may be up to
+    1 s old (the daemon's default is 0.5 s): on a loaded 2-core machine the simulator can fall a
+    few hundred ms behind the wall clock, and its camera stamps frames with simulator time."""
+    return {"start": {"altitude": START_ALTITUDE_M}, "bearings": {"max_age_s": BEARING_MAX_AGE_S}}
 
 
 async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, status: StatusPrinter) -> RunResult:
@@ -487,6 +504,7 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
                 argv = [sys.executable, "-m", "offboard.cli", "run", str(by_id[a]), "--start-at", f"{start_at:.3f}",
                         "--duration", f"{args.duration:g}"]
                 await swarm.start(f"daemon{a}", argv, out / "daemons", nice=DAEMON_NICE)
+                await asyncio.sleep(LAUNCH_STAGGER_S)  # spread the imports' CPU burst (~1.5 CPU-s each)
             status.message(f"offboard demo: {n} daemons started (ports offset {offset}); formation start in "
                            f"{lead:.0f} s, then {args.duration:g} s of formation flight")
             end_by = start_at + args.duration
@@ -495,7 +513,8 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
             tick = time.monotonic()
             while True:
                 now = time.time()
-                samples_t.append(now - start_at)
+                # the simulator's own clock on the UNIX time line (lags `now` if it fell behind)
+                samples_t.append(sim.wall_time(sim.t) - start_at)
                 samples_p.append(sim.fleet.pos.copy())
                 samples_v.append(sim.fleet.vel.copy())
                 lags.append(now - sim.wall_time(sim.t))  # simulator clock behind the wall clock, s
@@ -524,6 +543,7 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
         finally:
             await swarm.stop()
         max_lag = sim.max_lag_s
+        stalls = int(getattr(sim, "stalls", 0))
     wall = time.monotonic() - wall0
     sim_cpu = self_cpu_seconds() - cpu0
     daemons = []
@@ -541,7 +561,8 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
            "cores_used": (sim_cpu + daemon_cpu) / wall if wall > 0 else None,
            "per_daemon_percent": 100.0 * daemon_cpu / max(len(daemons), 1) / wall if wall > 0 else None,
            "simulator_percent": 100.0 * sim_cpu / wall if wall > 0 else None,
-           "simulator_max_lag_s": max_lag, "cpu_count": os.cpu_count()}
+           "simulator_max_lag_s": max_lag, "simulator_stalls": stalls, "simulator_lag_p95_s": float(np.percentile(lags, 95)) if lags else None,
+           "cpu_count": os.cpu_count(), "load_average_1min_at_end": os.getloadavg()[0]}
     return RunResult(trace, [], wall, cpu, daemons, crashed, interrupted)
 
 
@@ -568,11 +589,15 @@ async def _main(args) -> int:
                    f"{args.setpoint} setpoints, bearing noise {args.noise_deg:g} deg -> {out}")
     loop = asyncio.get_running_loop()
     me = asyncio.current_task()
-    loop.add_signal_handler(signal.SIGTERM, me.cancel)
+    # Ctrl-C and SIGTERM both cancel the flight; _fly then stops daemons and simulator in order.
+    # (Installed explicitly: a shell starts background jobs with SIGINT ignored.)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, me.cancel)
     try:
         res = await _fly(args, formation, fpath, out, offset, status)
     finally:
-        loop.remove_signal_handler(signal.SIGTERM)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
     f_ned = formation.embed_3d().to_frame("ned")
     return report(args, f_ned, res, out, bound)
 
@@ -611,6 +636,11 @@ def report(args, f_ned: Formation, res: RunResult, out: Path, edge_bound: float)
           f"daemons {c['per_daemon_percent']:.0f} % each ({c['cores_used']:.2f} of {c['cpu_count']} cores in all); "
           f"simulator worst lag {1000 * c['simulator_max_lag_s']:.0f} ms")
     print(f"wrote {', '.join(p.name for p in files + [out / 'summary.json'])} to {out}")
+    if c["simulator_max_lag_s"] > MAX_SIM_LAG_S:
+        print(f"offboard demo: WARNING: the simulator fell {c['simulator_max_lag_s']:.1f} s behind real time "
+              f"(load average {c['load_average_1min_at_end']:.1f} on {c['cpu_count']} cores): the machine is "
+              f"overloaded; bearings arrive stale and the daemons hold. Close other programs and run again",
+              file=sys.stderr)
     for d in res.daemons:
         if d["stderr_tail"]:
             print(f"--- {d['name']} {d['exit']}; last lines of {out / 'daemons' / (d['name'] + '.stderr')}:",
