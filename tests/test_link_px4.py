@@ -70,7 +70,7 @@ def test_state_from_encoded_telemetry():
     assert s.landed == "IN_AIR"
     s.update(_decoded(mavlink2.MAVLink_global_position_int_message(1, 473977418, 85455939, 488000, 3000,
                                                                     100, -50, 0, 9000)))
-    lat, lon, alt, rel = s.global_position
+    lat, _lon, _alt, rel = s.global_position
     assert lat == pytest.approx(47.3977418) and rel == pytest.approx(3.0)
     assert np.allclose(s.global_velocity, [1.0, -0.5, 0.0])
     s.update(_decoded(mavlink2.MAVLink_heartbeat_message(2, 12, 29, 50593792, 3, 3)))
@@ -107,7 +107,6 @@ def test_attitude_history_takes_the_short_arc():
 
 
 # ----- command_long against a real pymavlink peer over UDP -----
-import asyncio  # noqa: E402
 
 from offboard.mavlink.link import MavlinkLink  # noqa: E402
 

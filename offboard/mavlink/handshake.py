@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections.abc import Callable
 
@@ -136,7 +137,7 @@ async def _climb(vehicle: PX4Vehicle, current: dict, climb_to: float, speed: flo
 
     def climb_sp() -> Setpoint:
         err = climb_to - vehicle.state.altitude
-        if err != err:  # no LOCAL_POSITION_NED yet: climb slowly
+        if math.isnan(err):  # no LOCAL_POSITION_NED yet: climb slowly
             return velocity((0.0, 0.0, -0.2 * speed))
         vz = -max(min(speed, err), 0.2 * speed) if err > 0 else 0.0
         return velocity((0.0, 0.0, vz))

@@ -66,7 +66,7 @@ class LinkClosed(ConnectionError):
 
 
 class _Datagrams(asyncio.DatagramProtocol):
-    def __init__(self, link: "MavlinkLink") -> None:
+    def __init__(self, link: MavlinkLink) -> None:
         self.link = link
 
     def datagram_received(self, data: bytes, addr) -> None:
@@ -79,7 +79,7 @@ class _Datagrams(asyncio.DatagramProtocol):
 class _SerialPort:
     """A raw, non-blocking tty driven by loop.add_reader/add_writer (no pyserial)."""
 
-    def __init__(self, link: "MavlinkLink", device: str, baud: int) -> None:
+    def __init__(self, link: MavlinkLink, device: str, baud: int) -> None:
         import termios
         import tty
 
@@ -164,7 +164,7 @@ class MavlinkLink:
     @classmethod
     async def open(cls, url: str | Endpoint, source_system: int = 1, source_component: int = 191,
                    signing_key: bytes | None = None, *, link_id: int = 0,
-                   accept_unsigned: Iterable[str] = ()) -> "MavlinkLink":
+                   accept_unsigned: Iterable[str] = ()) -> MavlinkLink:
         """Open a link. ``signing_key`` (32 bytes) signs everything sent and rejects every
         unsigned, wrong-key or replayed frame except message types in ``accept_unsigned``."""
         ep = url if isinstance(url, Endpoint) else parse_url(url)
@@ -207,7 +207,7 @@ class MavlinkLink:
             q.put_nowait(None)
         self._subs.clear()
 
-    async def __aenter__(self) -> "MavlinkLink":
+    async def __aenter__(self) -> MavlinkLink:
         return self
 
     async def __aexit__(self, *exc) -> None:

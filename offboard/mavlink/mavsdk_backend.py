@@ -45,7 +45,7 @@ class MavsdkBackend:
         self._closed = False
 
     @classmethod
-    async def connect(cls, url: str, target_system: int | None = None, timeout: float = 10.0) -> "MavsdkBackend":
+    async def connect(cls, url: str, target_system: int | None = None, timeout: float = 10.0) -> MavsdkBackend:
         """Connect (MAVSDK URL, e.g. ``udpin://0.0.0.0:14540``) and wait for the first autopilot;
         MavsdkBackendError if none appears or its sysid is not ``target_system``."""
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk

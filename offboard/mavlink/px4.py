@@ -313,7 +313,7 @@ class PX4Vehicle:
         """Wait for the autopilot's HEARTBEAT; SysidMismatch if another sysid speaks here."""
         try:
             return await self._wait(self._hb_waiters, None, timeout)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise TimeoutError(f"link {self.link.endpoint}: no HEARTBEAT from sysid {self.target_system} "
                                f"within {timeout:.1f} s") from None
 
@@ -326,7 +326,7 @@ class PX4Vehicle:
                 return False
             try:
                 await self._wait(self._hb_waiters, None, left)
-            except (asyncio.TimeoutError, SysidMismatch):
+            except (TimeoutError, SysidMismatch):
                 pass
         return True
 
@@ -353,7 +353,7 @@ class PX4Vehicle:
                     if ack.result != mavlink2.MAV_RESULT_IN_PROGRESS:
                         return ack.result
                     deadline = time.monotonic() + timeout  # progress: give it another timeout
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 wait *= backoff
         raise CommandTimeout(f"sysid {self.target_system}: no COMMAND_ACK for {command_name(command)} "
                              f"after {retries + 1} attempts")
@@ -432,7 +432,7 @@ class PX4Vehicle:
             try:
                 msg = await self._wait(self._param_waiters, name, timeout)
                 return decode_param(msg.param_value, msg.param_type)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
         raise ParamError(f"sysid {self.target_system}: no PARAM_VALUE for {name} after {retries + 1} requests")
 
@@ -449,7 +449,7 @@ class PX4Vehicle:
             self.send(self.link.mav.param_set_encode(self.target_system, self.target_component, pid, wire, ptype))
             try:
                 msg = await self._wait(self._param_waiters, name, timeout)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             got = decode_param(msg.param_value, msg.param_type)
             if got == want:
