@@ -131,7 +131,7 @@ async def load(n: int, offset: int, proc, seconds: float) -> dict:
     return res
 
 
-def trial(n: int, seconds: float, camera: bool) -> dict:
+def trial(n: int, seconds: float, camera: bool, pin: bool) -> dict:
     from offboard.ports import udp_port_free
     for attempt in range(20):
         offset = 100 * attempt
@@ -144,14 +144,90 @@ def trial(n: int, seconds: float, camera: bool) -> dict:
     cmd = [sys.executable, __file__, "--serve", str(n), "--offset", str(offset), "--seconds", str(seconds),
            "--warmup", str(warmup)] + (["--camera"] if camera else [])
     cpus = sorted(os.sched_getaffinity(0))
+    pin = pin and len(cpus) > 1
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: os.sched_setaffinity(0, {cpus[0]}))
-    if len(cpus) > 1:
+                            preexec_fn=(lambda: os.sched_setaffinity(0, {cpus[0]})) if pin else None)
+    if pin:
         os.sched_setaffinity(0, set(cpus[1:]))
     try:
         return asyncio.run(load(n, offset, proc, seconds))
     finally:
         proc.wait(timeout=30)
+
+
+# ------------------------------------------------------------------ lockstep: CPU per sim second
+
+async def lockstep(n: int, sim_seconds: float, camera: bool) -> dict:
+    """CPU time one process needs per sim second, independent of other load on the machine: the
+    simulator's clock task is replaced by stepping it here, with real UDP in and out. Every 5th step
+    (50 Hz of sim time) each vehicle gets one setpoint datagram; the loop then delivers them before
+    the next step. The cost of *generating* the setpoints is measured and subtracted."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from offboard.ports import udp_port_free
+    from sim_bridge.server import SimBridge
+    f = grid_formation(n)
+    for attempt in range(40):
+        offset = 37 * attempt
+        pp = port_plan(n, offset)
+        ports = [p(k) for p in (pp.vehicle_offboard, pp.client_offboard, pp.vehicle_gcs) for k in range(n)]
+        if all(udp_port_free(p) for p in ports + [pp.gcs()]):
+            break
+    loop = asyncio.get_running_loop()
+    sinks = []
+    for port in [pp.client_offboard(k) for k in range(n)] + [pp.gcs()]:  # telemetry lands here (unread)
+        tr, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, local_addr=("127.0.0.1", port))
+        sinks.append(tr)
+    enc = mavlink2.MAVLink(None, srcSystem=245, srcComponent=190)
+    # two alternating setpoints per vehicle: every datagram is a new value (a controller's stream),
+    # so the simulator's shortcut for re-sent identical setpoints never applies here
+    frames2 = [[enc.set_position_target_local_ned_encode(0, k + 1, 1, 1, 3527, 0, 0, 0, vx, 0.0, -0.5, 0, 0, 0, 0, 0)
+                .pack(enc) for k in range(n)] for vx in (0.3, 0.31)]
+    cmds = [enc.command_long_encode(k + 1, 1, c, 0, 1, p2, 0, 0, 0, 0, 0).pack(enc)
+            for c, p2 in ((176, 6), (400, 0)) for k in range(n)]
+    sim = SimBridge(f, None, pp, speed=1.0, camera=camera)
+    await sim.start()
+    sim._task.cancel()  # we drive the clock
+    steps_per_sp = max(1, int(round(250 / 50)))
+    gen_cpu = 0.0
+
+    async def run(steps: int, send_cmds: bool = False) -> None:
+        nonlocal gen_cpu
+        for i in range(steps):
+            if i % steps_per_sp == 0:
+                c0 = time.process_time()
+                frames = frames2[(i // steps_per_sp) % 2]
+                for k in range(n):
+                    sinks[k].sendto(frames[k], ("127.0.0.1", pp.vehicle_offboard(k)))
+                gen_cpu += time.process_time() - c0
+                await asyncio.sleep(0)
+                await asyncio.sleep(0)
+            sim._step()
+        if send_cmds:
+            for i, b in enumerate(cmds):
+                sinks[i % n].sendto(b, ("127.0.0.1", pp.vehicle_offboard(i % n)))
+                if i % 50 == 49:
+                    await asyncio.sleep(0)
+            for _ in range(5):
+                await asyncio.sleep(0)
+
+    try:
+        await run(int(1.5 * 250), send_cmds=True)  # proof of life, then OFFBOARD + arm
+        await run(250)
+        gen_cpu = 0.0
+        t0, c0, sp0 = sim.t, time.process_time(), sum(c["setpoints"] for c in sim.counters)
+        sent0 = sum(c["sent"] for c in sim.counters)
+        await run(int(sim_seconds * 250))
+        cpu = time.process_time() - c0 - gen_cpu
+        dt = sim.t - t0
+        return {"n": n, "sim_s": dt, "cpu_s": cpu, "core_per_s": cpu / dt,
+                "offboard": sum(sim.mode(k) == "OFFBOARD" for k in range(n)),
+                "setpoints_per_s": (sum(c["setpoints"] for c in sim.counters) - sp0) / dt,
+                "messages_per_s": (sum(c["sent"] for c in sim.counters) - sent0) / dt}
+    finally:
+        await sim.stop()
+        for tr in sinks:
+            tr.close()
 
 
 def keeps_real_time(r: dict) -> bool:
@@ -167,32 +243,45 @@ def main() -> int:
     ap.add_argument("--counts", default="50,100,150,200,250")
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--camera", action="store_true")
+    ap.add_argument("--pin", action="store_true", help="pin the simulator to one core and the load to the others "
+                    "(only meaningful on an otherwise idle machine; the simulator is single-threaded anyway)")
     ap.add_argument("--serve", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--offset", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--warmup", type=float, default=3.0, help=argparse.SUPPRESS)
+    ap.add_argument("--wall", action="store_true", help="wall-clock trials with a load process (idle machine only)")
     a = ap.parse_args()
+    counts = [int(x) for x in a.counts.split(",")]
     if a.serve:
         asyncio.run(serve(a.serve, a.offset, a.seconds, a.warmup, a.camera))
         return 0
+    if a.wall:
+        best = 0
+        print(f"sim_bridge capacity (wall clock): 250 Hz physics, default telemetry, 50 Hz setpoints per vehicle, "
+              f"camera {'on' if a.camera else 'off'}, server {'pinned to one core' if a.pin else 'unpinned'}")
+        print(f"{'N':>5} {'sim/wall':>8} {'max lag ms':>10} {'core/s':>6} {'offboard':>8} "
+              f"{'tx msg/s':>9} {'rx sp/s':>8}  real time")
+        for n in counts:
+            r = trial(n, a.seconds, a.camera, a.pin)
+            ok = keeps_real_time(r)
+            print(f"{n:>5} {r['sim_s'] / r['wall_s']:>8.3f} {r['max_lag_s'] * 1000:>10.1f} {core_per_sim_second(r):>6.2f} "
+                  f"{r['offboard']:>8} {r['messages_sent'] / r['wall_s']:>9.0f} {r['setpoints_received'] / r['wall_s']:>8.0f}"
+                  f"  {'yes' if ok else 'NO'}", flush=True)
+            if ok:
+                best = max(best, n)
+        print(f"capacity: {best} vehicles kept in real time (wall clock) by one process")
+        return 0
     best = 0
-    best_cpu = 0
-    print(f"sim_bridge capacity: 250 Hz physics, default telemetry, 50 Hz setpoints per vehicle, "
-          f"camera {'on' if a.camera else 'off'}, server pinned to one core")
-    print(f"{'N':>5} {'sim/wall':>8} {'max lag ms':>10} {'core/s':>6} {'offboard':>8} "
-          f"{'tx msg/s':>9} {'rx sp/s':>8}  real time")
-    for n in [int(x) for x in a.counts.split(",")]:
-        r = trial(n, a.seconds, a.camera)
-        ok = keeps_real_time(r)
-        core = core_per_sim_second(r)
-        print(f"{n:>5} {r['sim_s'] / r['wall_s']:>8.3f} {r['max_lag_s'] * 1000:>10.1f} {core:>6.2f} "
-              f"{r['offboard']:>8} {r['messages_sent'] / r['wall_s']:>9.0f} {r['setpoints_received'] / r['wall_s']:>8.0f}"
-              f"  {'yes' if ok else 'NO'}", flush=True)
+    print(f"sim_bridge capacity (CPU per sim second, lockstep): 250 Hz physics, default telemetry on both links, "
+          f"50 Hz setpoints per vehicle over UDP, all in OFFBOARD, camera {'on' if a.camera else 'off'}")
+    print(f"{'N':>5} {'core/s':>7} {'offboard':>8} {'tx msg/s':>9} {'rx sp/s':>8}  fits one core (<= 0.9)")
+    for n in counts:
+        r = asyncio.run(lockstep(n, a.seconds, a.camera))
+        ok = r["core_per_s"] <= 0.9 and r["offboard"] == n
+        print(f"{n:>5} {r['core_per_s']:>7.3f} {r['offboard']:>8} {r['messages_per_s']:>9.0f} "
+              f"{r['setpoints_per_s']:>8.0f}  {'yes' if ok else 'NO'}", flush=True)
         if ok:
             best = max(best, n)
-        if core <= 0.9 and r["offboard"] == n:
-            best_cpu = max(best_cpu, n)
-    print(f"capacity: {best} vehicles kept in real time (wall clock) by one process on one core; "
-          f"CPU capacity (<= 0.9 core per sim second): {best_cpu}")
+    print(f"capacity: {best} vehicles in real time on one core (<= 0.9 core per sim second)")
     return 0
 
 

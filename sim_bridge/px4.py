@@ -230,12 +230,12 @@ class Px4Vehicle:
                 self.fleet.land(self.k)
 
     # ---- inputs --------------------------------------------------------------------------------
-    def on_setpoint(self, t: float, sp: Setpoint) -> None:
+    def on_setpoint(self, t: float, sp: Setpoint, apply: bool = True) -> None:
         if t - self.last_sp_t > STREAM_MAX_GAP_S:
             self.stream_start_t = t
         self.last_sp_t = t
         self.last_setpoint = sp
-        if self.mode == "OFFBOARD" and self.armed:
+        if apply and self.mode == "OFFBOARD" and self.armed:
             self._apply(self.k, sp)
         self._reschedule(t)
 

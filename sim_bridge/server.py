@@ -42,6 +42,7 @@ MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MAV_CMD_GET_HOME_POSITION = 410
 OFFBOARD_LINK, GCS_LINK = 0, 1
+MAX_DATAGRAM = 1400  # bytes of MAVLink frames batched into one telemetry datagram (below a 1500 MTU)
 
 # physics limit fields driven by PX4 parameters (name in VehicleLimits, scale from the param's unit)
 PARAM_TO_LIMIT = {
@@ -100,6 +101,7 @@ class Link(asyncio.DatagramProtocol):
         self.parser = mavlink2.MAVLink(None, srcSystem=k + 1, srcComponent=AUTOPILOT_COMPONENT)
         self.parser.robust_parsing = True
         self.counters: Counter = bridge.counters[k]
+        self.batch: bytearray | None = None  # collecting frames for one datagram when not None
 
     # -- asyncio protocol ------------------------------------------------------------------------
     def connection_made(self, transport) -> None:
@@ -158,9 +160,21 @@ class Link(asyncio.DatagramProtocol):
         return self.default_remote
 
     def write(self, buf: bytes) -> None:
-        if self.transport is not None and not self.transport.is_closing():
+        self.counters["sent"] += 1
+        if self.batch is not None:
+            if len(self.batch) + len(buf) > MAX_DATAGRAM:
+                self.flush()
+            self.batch += buf
+        elif self.transport is not None and not self.transport.is_closing():
             self.transport.sendto(buf, self.remote())
-            self.counters["sent"] += 1
+
+    def flush(self) -> None:
+        """Send the frames collected since the last flush as one datagram (PX4 batches frames too)."""
+        if self.batch and self.transport is not None and not self.transport.is_closing():
+            self.transport.sendto(bytes(self.batch), self.remote())
+            self.counters["datagrams_sent"] += 1
+        if self.batch is not None:
+            self.batch.clear()
 
 
 class Parts:
@@ -250,12 +264,14 @@ class SimBridge:
                            camera=camera, seed=seed)
         self.fleet = self.parts.fleet
         self.deadlines = np.full(self.n, math.inf)
+        self._pushed_key: list[tuple | None] = [None] * self.n  # raw fields of the last setpoint pushed
+        self._handling_key: tuple | None = None
         self.params = [ParamTable({"MAV_SYS_ID": k + 1},
                                   on_change=self._param_changed_cb(k)) for k in range(self.n)]
         self._push_limits_to_params()
         self.vehicles = [Px4Vehicle(k, self.fleet, self.params[k], self.parts.home_ned[k], self.deadlines,
                                     self._apply_setpoint, airborne=bool(self.parts.airborne[k]), t=0.0,
-                                    on_leave_offboard=self.parts.delay.clear)
+                                    on_leave_offboard=self._leave_offboard)
                          for k in range(self.n)]
         for k, v in enumerate(self.vehicles):
             v._home_amsl = float(self.parts.home_lla[k, 2])
@@ -371,7 +387,9 @@ class SimBridge:
             if target - self.steps > max_backlog:
                 # stalled (process descheduled, CPU-bound): let sim time fall behind instead of
                 # jumping ahead in one burst, which would look to clients like a setpoint gap
-                wall0 += (target - self.steps - max_backlog) * self.dt / self.speed
+                shift = (target - self.steps - max_backlog) * self.dt / self.speed
+                wall0 += shift
+                self.parts.epoch0 += shift  # camera stamps follow (else every later frame is stale)
                 target = self.steps + max_backlog
                 self.stalls += 1
             while self.steps < target:
@@ -391,7 +409,7 @@ class SimBridge:
             if v.mode == "OFFBOARD" and v.armed:
                 self.fleet.command_setpoint(k, sp)
             else:
-                parts.delay.clear(k)
+                self._leave_offboard(k)
         events = self.fleet.step(dt)
         self.steps += 1
         self.t = t_next
@@ -403,13 +421,20 @@ class SimBridge:
         if self.steps % self._tele_every:
             return
         links, cols = self.schedule.due(t)
-        if len(links):
+        if len(links) and self.links:
             snap = self.snapshot()
+            used = []
             for li, c in zip(links.tolist(), cols.tolist()):
                 k, kind = divmod(li, 2)
-                if self.links:
-                    tm.send(self.links[k][kind].mav, tm.STREAMS[c], k, snap, self.vehicles[k],
-                            self.counters[k]["bad_frames"] + self.counters[k]["malformed"])
+                ln = self.links[k][kind]
+                if ln.batch is None:
+                    ln.batch = bytearray()
+                    used.append(ln)
+                tm.send(ln.mav, tm.STREAMS[c], k, snap, self.vehicles[k],
+                        self.counters[k]["bad_frames"] + self.counters[k]["malformed"])
+            for ln in used:
+                ln.flush()
+                ln.batch = None
         if self.links:
             for k, datagram in parts.camera_due(t, self.wall_time(t)):
                 self.links[k][OFFBOARD_LINK].transport.sendto(datagram, (self.host, self.port_plan.camera(k)))
@@ -431,6 +456,11 @@ class SimBridge:
 
     def _apply_setpoint(self, k: int, sp: Setpoint) -> None:
         self.parts.delay.push(self.t, k, sp)
+        self._pushed_key[k] = self._handling_key
+
+    def _leave_offboard(self, k: int) -> None:
+        self.parts.delay.clear(k)
+        self._pushed_key[k] = None
 
     # ---- MAVLink message handling --------------------------------------------------------------
     def _for_me(self, link: Link, target_system: int, target_component: int, broadcast_ok: bool) -> bool:
@@ -446,6 +476,16 @@ class SimBridge:
         if typ == "SET_POSITION_TARGET_LOCAL_NED":
             if not self._for_me(link, m.target_system, m.target_component, False):
                 return
+            v = self.vehicles[k]
+            key = None
+            if m.coordinate_frame == 1:
+                key = (m.type_mask, m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw, m.yaw_rate)
+                if key == self._pushed_key[k] and v.mode == "OFFBOARD" and v.armed:
+                    # the same setpoint again (MAVSDK re-sends every 50 ms): proof of life only,
+                    # the delay line already holds it
+                    link.counters["setpoints"] += 1
+                    v.on_setpoint(self.t, v.last_setpoint, apply=False)
+                    return
             body = self.body_to_ned(k) if m.coordinate_frame == 8 else None
             sp = decode_setpoint(m.coordinate_frame, m.type_mask, (m.x, m.y, m.z), (m.vx, m.vy, m.vz),
                                  (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate, body)
@@ -455,7 +495,11 @@ class SimBridge:
                 log.debug("vehicle %d: setpoint ignored: %s", k + 1, sp)
                 return
             link.counters["setpoints"] += 1
-            self.vehicles[k].on_setpoint(self.t, sp)
+            self._handling_key = key
+            try:
+                v.on_setpoint(self.t, sp)
+            finally:
+                self._handling_key = None
         elif typ in ("COMMAND_LONG", "COMMAND_INT"):
             if not self._for_me(link, m.target_system, m.target_component, True):
                 return

@@ -161,8 +161,9 @@ class StreamSchedule:
         self.default = np.array([[r.get(m, 0.0) for m in STREAMS] for r in default_rates], dtype=float)
         with np.errstate(divide="ignore"):
             self.interval = np.where(self.default > 0, 1.0 / np.maximum(self.default, 1e-12), np.inf)
-        # staggered phases spread the load of many vehicles over each period
-        phase = rng.random(self.interval.shape)
+        # one random phase per link spreads the load of many vehicles over each period; the streams
+        # of one link share it, so messages due together leave in one datagram (as PX4 batches)
+        phase = rng.random((self.interval.shape[0], 1))
         self.next_due = t0 + np.where(np.isfinite(self.interval), phase * np.minimum(self.interval, 1.0), np.inf)
 
     def due(self, t: float) -> tuple[np.ndarray, np.ndarray]:
