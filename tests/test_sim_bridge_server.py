@@ -443,3 +443,26 @@ async def test_camera_datagrams_and_truthful_telemetry_without_estimate_error(tm
     finally:
         for s in cams:
             s.close()
+
+
+async def test_position_setpoints_are_in_each_vehicles_local_frame(tmp_path, port_plan):
+    from sim_bridge.world import WorldConfig
+    f = trio(tmp_path)
+    world = WorldConfig.default(f, airborne=True)
+    async with SimBridge(f, world, port_plan, speed=3.0, camera=False, estimate_error=False) as sim:
+        c = Client(port_plan.client_offboard(1))  # vehicle 1: its home is not the world origin
+        try:
+            await c.connect()
+            home = sim.world.home_ned[1]
+            assert np.hypot(*home[:2]) > 1.0
+            task = asyncio.create_task(c.stream(POS_YAW, 0.02, target=2, pos=(1.0, -1.0, -3.0)))
+            await sim.wait_sim(1.3)
+            assert await c.command(176, 1, 6, 0, target=2) == 0
+            assert sim.mode(1) == "OFFBOARD"
+            await sim.wait_sim(8.0)
+            assert sim.fleet.pos[1] - home == pytest.approx([1.0, -1.0, -3.0], abs=0.3)
+            lp = await c.wait_type("LOCAL_POSITION_NED", 2)
+            assert (lp.x, lp.y, lp.z) == pytest.approx((1.0, -1.0, -3.0), abs=0.3)
+            task.cancel()
+        finally:
+            c.close()
