@@ -32,7 +32,6 @@ def test_rk4_with_held_input_is_exact_for_the_double_integrator():
     # positions must satisfy the discrete kinematics p(t+T) = p + v T + u T^2 / 2 to round-off.
     sc = load_scenario(scenario_paths()["case3_comparison"])
     res = run_scenario(sc, "bearing_pd", duration=0.05, control_period=1e-3, dt=2.5e-4)
-    res.t.size  # logged at the control rate here (log_interval 0.01 > 0.05/5)
     full = run_scenario(sc.replace(log_interval=1e-3), "bearing_pd", duration=0.05)
     f = full.follower_idx
     p, v, u = full.p[:, 0, f], full.v[:, 0, f], full.u[:, 0]

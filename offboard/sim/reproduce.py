@@ -14,8 +14,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from ..formation_file import load_formation
 from ..yamlfile import ConfigError
 from .metrics import squeeze_run, to_jsonable
