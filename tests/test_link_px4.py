@@ -174,3 +174,33 @@ async def test_a_broken_listener_is_counted_and_the_link_keeps_working(port_plan
     finally:
         await client.close()
         await peer.close()
+
+
+async def test_two_vehicles_sharing_one_udpin_port(port_plan):
+    """PX4 SITL instances > 9 all send to 14549: one link, two PX4Vehicles, replies routed by sysid."""
+    client = await MavlinkLink.open(f"udpin://127.0.0.1:{port_plan.client_offboard(0)}")
+    peers = [await MavlinkLink.open(
+        f"udpout://127.0.0.1:{port_plan.client_offboard(0)}?bind={port_plan.vehicle_offboard(i)}",
+        source_system=i + 1, source_component=1) for i in range(2)]
+    got = {1: [], 2: []}
+    try:
+        for i, p in enumerate(peers):
+            p.add_listener(lambda m, i=i: got[i + 1].append(m.target_system) if m.get_type() == "COMMAND_LONG" else None)
+            p.add_listener(lambda m, p=p: p.send(p.mav.command_ack_encode(m.command, 0))
+                           if m.get_type() == "COMMAND_LONG" else None)
+        for p in peers:
+            p.send(p.mav.heartbeat_encode(2, 12, 29, 50593792, 3))
+        v1, v2 = px4.PX4Vehicle(client, 1), px4.PX4Vehicle(client, 2)
+        await v1.wait_heartbeat(2.0)
+        peers[0].send(peers[0].mav.heartbeat_encode(2, 12, 29, 50593792, 3))  # sysid 1 spoke last
+        await v2.wait_heartbeat(2.0)
+        assert await v2.command_long(400, 1, timeout=0.5) == 0  # reaches sysid 2, not the last sender
+        assert await v1.command_long(400, 1, timeout=0.5) == 0
+        assert got == {1: [1], 2: [2]}
+        v3 = px4.PX4Vehicle(client, 3)
+        with pytest.raises(px4.SysidMismatch, match=r"expected autopilot sysid 3, got HEARTBEAT from sysid 1, 2"):
+            await v3.wait_heartbeat(0.3)
+    finally:
+        await client.close()
+        for p in peers:
+            await p.close()

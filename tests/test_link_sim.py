@@ -38,7 +38,7 @@ async def test_wait_heartbeat_checks_the_sysid(sim, port_plan):
         hb = await good.wait_heartbeat(3.0)
         assert hb.get_srcSystem() == 2 and good.state.mode == "HOLD" and not good.state.armed
         with pytest.raises(SysidMismatch, match="expected autopilot sysid 3, got HEARTBEAT from sysid 1"):
-            await wrong.wait_heartbeat(3.0)
+            await wrong.wait_heartbeat(1.5)  # only sysid 1 speaks on this port
     finally:
         await good.link.close()
         await wrong.link.close()

@@ -152,6 +152,8 @@ class MavlinkLink:
         self.endpoint = endpoint
         self.mav = mav
         self.remote: tuple | None = (endpoint.host, endpoint.port) if endpoint.scheme == "udpout" else None
+        self.peers: dict[int, tuple] = {}  # udpin: sysid -> address it last spoke from
+        self.autopilots: dict[int, float] = {}  # sysid -> UNIX time of its last autopilot HEARTBEAT
         self._transport: asyncio.DatagramTransport | None = None
         self._serial: _SerialPort | None = None
         self._subs: list[tuple[asyncio.Queue, frozenset[str] | None]] = []
@@ -241,12 +243,13 @@ class MavlinkLink:
         self.mav.seq = (self.mav.seq + 1) % 256
         if self._serial is not None:
             self._serial.write(buf)
-        elif self.remote is None:
-            self._stats["tx_unrouted"] += 1
-            return
         else:
+            dest = self._destination(msg)
+            if dest is None:
+                self._stats["tx_unrouted"] += 1
+                return
             try:
-                self._transport.sendto(buf, self.remote)
+                self._transport.sendto(buf, dest)
             except OSError:
                 self._stats["tx_errors"] += 1
                 return
@@ -286,7 +289,7 @@ class MavlinkLink:
 
     def _on_datagram(self, data: bytes, addr) -> None:
         self._stats["datagrams"] += 1
-        if self._dispatch(self._parse(data)) and self.endpoint.scheme == "udpin":
+        if self._dispatch(self._parse(data), addr) and self.endpoint.scheme == "udpin":
             self.remote = addr
         # A datagram carries whole frames: a truncated tail must not poison the next one.
         if self.mav.buf_len():
@@ -310,7 +313,16 @@ class MavlinkLink:
             self._reset_parser()
             return []
 
-    def _dispatch(self, msgs: list) -> int:
+    def _destination(self, msg) -> tuple | None:
+        """udpin: a message addressed to a sysid goes where that sysid spoke from (several PX4
+        instances may share one port: SITL instances > 9 all send to 14549); else the last sender."""
+        if self.endpoint.scheme == "udpin" and self.peers:
+            target = getattr(msg, "target_system", 0)
+            if target and target in self.peers:
+                return self.peers[target]
+        return self.remote
+
+    def _dispatch(self, msgs: list, addr=None) -> int:
         good = 0
         now = time.time()
         for m in msgs:
@@ -327,6 +339,10 @@ class MavlinkLink:
             good += 1
             self._stats["rx"] += 1
             m._rx_time = now
+            if addr is not None:
+                self.peers[m.get_srcSystem()] = addr
+            if name == "HEARTBEAT" and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
+                self.autopilots[m.get_srcSystem()] = now
             for fn in self._listeners:
                 try:
                     fn(m)

@@ -254,7 +254,8 @@ class PX4Vehicle:
         self._ack_waiters: dict[int, list[asyncio.Future]] = {}
         self._param_waiters: dict[str, list[asyncio.Future]] = {}
         self._hb_waiters: list[asyncio.Future] = []
-        self._other_autopilot: int | None = None
+        self.last_heartbeat = None  # the autopilot's last HEARTBEAT message
+        self.other_autopilots: set[int] = set()  # autopilot sysids heard on this link that are not ours
         self._t0 = time.monotonic()
         link.add_listener(self._on_message)
 
@@ -273,21 +274,16 @@ class PX4Vehicle:
     def _on_message(self, msg) -> None:
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
         name = msg.get_type()
-        if name == "HEARTBEAT" and comp == self.target_component and msg.type not in _AUTOPILOT_TYPES_IGNORED \
-                and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID and src != self.target_system:
-            self._other_autopilot = src
-            for f in self._hb_waiters:
-                if not f.done():
-                    f.set_exception(SysidMismatch(
-                        f"link {self.link.endpoint}: expected autopilot sysid {self.target_system}, "
-                        f"got HEARTBEAT from sysid {src}"))
-            return
         if src != self.target_system:
+            if name == "HEARTBEAT" and comp == self.target_component and msg.type not in _AUTOPILOT_TYPES_IGNORED \
+                    and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
+                self.other_autopilots.add(src)  # another vehicle on this link (shared port, or misconfigured)
             return
         if name == "HEARTBEAT" and comp != self.target_component:
             return  # modes only from the autopilot component (as MAVSDK does)
         self.state.update(msg)
         if name == "HEARTBEAT":
+            self.last_heartbeat = msg
             for f in self._hb_waiters:
                 if not f.done():
                     f.set_result(msg)
@@ -309,11 +305,21 @@ class PX4Vehicle:
         finally:
             lst.remove(fut)
 
-    async def wait_heartbeat(self, timeout: float = 5.0):
-        """Wait for the autopilot's HEARTBEAT; SysidMismatch if another sysid speaks here."""
+    async def wait_heartbeat(self, timeout: float = 5.0, fresh_s: float = 1.5):
+        """Wait for the autopilot's HEARTBEAT. If only other sysids spoke on this link within
+        ``timeout``: SysidMismatch naming expected and got; if nobody did: TimeoutError.
+        (Other vehicles may share the port, so a foreign HEARTBEAT alone is not yet an error.)
+        A HEARTBEAT received less than ``fresh_s`` ago counts: it returns at once."""
+        if self.last_heartbeat is not None and self.state.heartbeat_age() < fresh_s:
+            return self.last_heartbeat
         try:
             return await self._wait(self._hb_waiters, None, timeout)
         except TimeoutError:
+            others = self.other_autopilots | (set(self.link.autopilots) - {self.target_system})
+            if others:
+                got = ", ".join(map(str, sorted(others)))
+                raise SysidMismatch(f"link {self.link.endpoint}: expected autopilot sysid {self.target_system}, "
+                                    f"got HEARTBEAT from sysid {got}") from None
             raise TimeoutError(f"link {self.link.endpoint}: no HEARTBEAT from sysid {self.target_system} "
                                f"within {timeout:.1f} s") from None
 
@@ -326,7 +332,7 @@ class PX4Vehicle:
                 return False
             try:
                 await self._wait(self._hb_waiters, None, left)
-            except (TimeoutError, SysidMismatch):
+            except TimeoutError:
                 pass
         return True
 
