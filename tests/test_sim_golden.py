@@ -44,3 +44,20 @@ def test_metrics_match_golden_file(name):
     # the golden run is not trivial: it starts far from the formation and moves
     for law, m in want["laws"].items():
         assert m["max_bearing_error"] > 1.0 and m["peak_u"] > 10.0, law
+
+
+def test_table2_renders_paper_numbers_and_verdicts():
+    from offboard.sim.reproduce import table2
+    from offboard.sim.scenario import load_scenario, scenario_paths
+
+    sc = load_scenario(scenario_paths()["case3_comparison"])
+    golden = json.loads((GOLDEN_DIR / "case3_short.json").read_text())
+    sc = sc.replace(windows=tuple(tuple(w["window"]) for w in golden["laws"]["bearing_pd"]["windows"]))
+    text = table2(sc, golden["laws"])
+    lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
+    assert len(lines) == 7                               # header + Table 2's six indices
+    assert "(2.29)" in lines[1] and "(0.56)" in lines[2] and "(5.2 s)" in lines[6]
+    prop = golden["laws"]["ndo_backstepping"]["windows"]
+    pd = golden["laws"]["bearing_pd"]["windows"]
+    want = "yes" if prop[1]["rms_bearing_error"] < pd[1]["rms_bearing_error"] else "NO"
+    assert lines[3].rstrip(" |").endswith(want)
