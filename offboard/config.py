@@ -32,7 +32,7 @@ SCHEMA_PATH = Path(__file__).with_name("schemas") / "drone-config.schema.json"
 # The daemon's gains (docs/daemon.md explains and measures them). The paper's k1 = 90, k2 = 10,
 # r = 100 assume an ideal double integrator; PX4's velocity loop lags ~0.5 s, which these respect.
 DAEMON_GAINS: dict[str, dict[str, Any]] = {
-    "ndo_backstepping": {"k1": 0.6, "k2": 1.5, "r": 4.0, "m1": 1.0, "m2": 1.0, "m3": 1.0, "m4": 1.0,
+    "ndo_backstepping": {"k1": 2.0, "k2": 1.5, "r": 4.0, "m1": 1.0, "m2": 1.0, "m3": 1.0, "m4": 1.0,
                          "k_cross": 0.5, "alphadot_tau": 0.3, "filter_cutoff_hz": 2.0,
                          "observer_arg_limit": 3.0, "observer_max_substep": 0.02},
     "bearing_pd": {"kp": 1.0, "kd": 1.5, "gdot_tau": 0.3},

@@ -98,20 +98,20 @@ class Daemon:
         self._reported: set = set()
         self.ticks = 0
         self.overruns = 0
+        self.max_tick_s = 0.0
         self.last_row: dict = {}
 
     # ------------------------------------------------------------------ helpers
 
     def transition(self, new: Mode, reason: str) -> None:
-        tr = self.sup.to(time.time(), new, reason)
-        if tr is not None:
-            self.log.warning("vehicle %s: %s -> %s: %s", self.id, tr.old.value, tr.new.value, reason)
-            self._event = f"{tr.old.value}->{tr.new.value}: {reason}"
+        self._note(self.sup.to(time.time(), new, reason))
 
     def _note(self, tr) -> None:
+        """Log a transition once, and put it in the next flight-log row's ``event``."""
         if tr is not None:
             self.log.warning("vehicle %s: %s -> %s: %s", self.id, tr.old.value, tr.new.value, tr.reason)
-            self._event = f"{tr.old.value}->{tr.new.value}: {tr.reason}"
+            text = f"{tr.old.value}->{tr.new.value}: {tr.reason}"
+            self._event = f"{self._event} | {text}" if self._event else text
 
     def mission_time(self, now: float) -> float | None:
         return None if self.start_at is None else now - self.start_at
@@ -257,7 +257,9 @@ class Daemon:
                 return
             first = True
             while not self.stop.is_set():
-                self.sender = SetpointSender(self.vehicle, stall_timeout=max(0.3, 6 * self.period))
+                # 0.8 s < COM_OF_LOSS_T (1 s): a loop blocked this long stops the stream for good
+                # (PX4's failsafe decides) and the daemon re-enters OFFBOARD once it runs again
+                self.sender = SetpointSender(self.vehicle, stall_timeout=max(0.8, 6 * self.period))
                 if not await self._handshake():
                     break
                 if first and self.start_at is None:
@@ -268,6 +270,8 @@ class Daemon:
                     if not await self._wait_link():
                         break
                     continue
+                if result == "restart":
+                    continue
                 break
         except Exception as exc:  # a bug must still end in the on-stop action and a flushed log
             self.log.exception("vehicle %s: daemon error: %s", self.id, exc)
@@ -277,13 +281,15 @@ class Daemon:
             if self.sender is not None:
                 self.sender.stop()
             await self._stop_action()
+            if self.vehicle is not None:
+                self._log_row(time.time(), self.mission_time(time.time()), None, None, None, force=True)
             raise _Finished()
 
     # ------------------------------------------------------------------ control loop
 
     async def _fly(self) -> str:
         """Fixed-rate loop (drift-free: tick k at t0 + k * period on loop.time()); returns
-        "link_lost", "stop" or "left_offboard"."""
+        "link_lost", "restart" (our own stream stalled), "stop" or "left_offboard"."""
         loop = asyncio.get_running_loop()
         watch = asyncio.ensure_future(self.sender.watch())
         t0 = loop.time()
@@ -292,6 +298,8 @@ class Daemon:
         self.ctrl.reset(None)
         self._enter_flying_state()
         not_offboard_since = None
+        last_send = time.monotonic()
+        own_gap_at = -1e9  # when our own setpoint stream last had a gap > 0.5 s
         try:
             while True:
                 k += 1
@@ -318,6 +326,15 @@ class Daemon:
                 if self.sup.mode == Mode.LINK_LOST:
                     self._log_row(now, tm, None, None, None)
                     return "link_lost"
+                mono = time.monotonic()
+                if mono - last_send > 0.5:
+                    own_gap_at = mono
+                last_send = mono
+                if st.mode != "OFFBOARD" and mono - own_gap_at < 5.0:
+                    # PX4 left OFFBOARD because *our* stream had a gap (a blocked loop): re-enter
+                    self.transition(Mode.HANDSHAKE, f"vehicle in {st.mode} after a gap in our own setpoint "
+                                                    f"stream: re-entering OFFBOARD")
+                    return "restart"
                 if st.mode != "OFFBOARD":
                     not_offboard_since = not_offboard_since or now
                     if now - not_offboard_since > max(2.0, 2 * self.cfg.timeouts.link_loss_s / 3):
@@ -330,10 +347,13 @@ class Daemon:
                 else:
                     not_offboard_since = None
                 if watch.done() and watch.result():
-                    # our own loop stalled: PX4 will fail over; treat as a link loss (re-handshake)
-                    self.transition(Mode.LINK_LOST, "setpoint stream stalled (control loop blocked)")
-                    return "link_lost"
+                    # our own loop stalled: the stream stopped, PX4 fails over; re-enter OFFBOARD
+                    self.transition(Mode.HANDSHAKE, f"setpoint stream stalled > {self.sender.stall_timeout:g} s "
+                                                    f"(control loop blocked): re-entering OFFBOARD")
+                    return "restart"
+                t_tick = time.perf_counter()
                 self._tick(loop.time(), now, tm)
+                self.max_tick_s = max(self.max_tick_s, time.perf_counter() - t_tick)
         finally:
             watch.cancel()
 
@@ -412,7 +432,8 @@ class Daemon:
         if "outside-fence" in reasons:
             if "fence" not in self._reported:
                 self._reported.add("fence")
-                self._event = self._event or f"geofence: outside {cfg.geofence.min}..{cfg.geofence.max}, returning"
+                text = f"geofence: outside {cfg.geofence.min}..{cfg.geofence.max}, returning"
+                self._event = f"{self._event} | {text}" if self._event else text
                 self.log.warning("vehicle %s: outside the geofence at %s: commanding back inside", self.id,
                                  np.round(p, 2).tolist())
         else:
@@ -427,7 +448,7 @@ class Daemon:
             self.log.error("vehicle %s: setpoint refused: %s", self.id, exc)
         self._log_row(now, tm, (g, valid, n_valid), safe, (v0, alpha, ehat))
 
-    def _log_row(self, now, tm, bear, sp, extra) -> None:
+    def _log_row(self, now, tm, bear, sp, extra, force: bool = False) -> None:
         st = self.vehicle.state
         p, v = self._position()
         if bear is None:
@@ -452,7 +473,7 @@ class Daemon:
         self._event = ""
         self.last_row = row
         rate = self.cfg.log.rate_hz
-        if rate is None or row["event"] or now - getattr(self, "_last_log_t", -1e9) >= 1.0 / rate:
+        if rate is None or force or row["event"] or now - getattr(self, "_last_log_t", -1e9) >= 1.0 / rate:
             self._last_log_t = now
             self.flog.row(**row)
 
@@ -572,7 +593,8 @@ class Daemon:
                 "convergence_time_s": _num(conv), "convergence_threshold": CONVERGENCE_THRESHOLD,
                 "exit_code": self.outcome.exit_code, "reason": self.outcome.reason,
                 "final_mode": self.outcome.stop_mode, "state": self.sup.mode.value,
-                "ticks": self.ticks, "overruns": self.overruns, "log": str(self.log_path),
+                "bearings_accepted": self.book.accepted_total, "bearings_dropped": dict(self.book.dropped_totals),
+                "ticks": self.ticks, "overruns": self.overruns, "max_tick_ms": round(1e3 * self.max_tick_s, 2), "log": str(self.log_path),
                 "transitions": [[round(t.t, 3), t.new.value, t.reason] for t in self.sup.transitions]}
 
 
