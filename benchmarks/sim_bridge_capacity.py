@@ -62,13 +62,15 @@ async def serve(n: int, offset: int, seconds: float, warmup: float, camera: bool
         await asyncio.sleep(warmup)
         loop = asyncio.get_running_loop()
         t0, w0, c0, b0 = sim.t, loop.time(), time.process_time(), sim.busy_s
+        sent0 = sum(c["sent"] for c in sim.counters)
+        sp0 = sum(c["setpoints"] for c in sim.counters)
         sim.max_lag_s = 0.0
         await asyncio.sleep(seconds)
         w1 = loop.time()
         lag_now = (w1 - w0) - (sim.t - t0)
         modes = [sim.mode(k) for k in range(n)]
-        sent = sum(c["sent"] for c in sim.counters)
-        sp = sum(c["setpoints"] for c in sim.counters)
+        sent = sum(c["sent"] for c in sim.counters) - sent0
+        sp = sum(c["setpoints"] for c in sim.counters) - sp0
         print(json.dumps({"n": n, "sim_s": sim.t - t0, "wall_s": w1 - w0, "cpu_s": time.process_time() - c0,
                           "busy_s": sim.busy_s - b0, "max_lag_s": sim.max_lag_s, "lag_end_s": lag_now,
                           "offboard": modes.count("OFFBOARD"), "armed": sum(sim.armed(k) for k in range(n)),
