@@ -344,7 +344,9 @@ class Px4Vehicle:
         act = int(self.params["COM_OBL_RC_ACT"])
         log.warning("vehicle %d: offboard setpoints lost at t=%.3f (last %.3f), COM_OBL_RC_ACT=%d",
                     self.k + 1, t, self.last_sp_t, act)
-        if act in (0, 1, 2, 3):  # position/altitude/manual need RC; without RC PX4 falls back to Return
+        if self.fleet.landed[self.k]:  # still on the ground: no RTL/LAND flight, stay (pre-flight disarm follows)
+            self._set_mode(t, "HOLD", "offboard lost on the ground")
+        elif act in (0, 1, 2, 3):  # position/altitude/manual need RC; without RC PX4 falls back to Return
             self._set_mode(t, "RTL", "offboard lost")
         elif act == 4:
             self._set_mode(t, "LAND", "offboard lost")

@@ -128,7 +128,8 @@ async def test_velocity_then_acceleration_setpoints_move_the_vehicle(rig):
 async def test_offboard_loss_timing_and_default_action_rtl(rig):
     sim, c = rig
     task = await enter_offboard(sim, c, vel=(0.0, 0.0, -1.0))
-    await sim.wait_sim(4.0)
+    await sim.wait_sim(5.0)
+    assert not sim.fleet.landed[0]
     task.cancel()
     v = sim.vehicles[0]
     assert await sim.wait_for(lambda: sim.mode(0) != "OFFBOARD", 3.0)
@@ -153,6 +154,14 @@ async def test_offboard_loss_action_hold_set_over_param(rig):
     t_mode = next(t for t, e in v.events if e == "mode HOLD")
     assert abs((t_mode - v.last_sp_t) - 0.5) < 0.1
     assert sim.mode(0) == "HOLD" and sim.armed(0)
+
+
+async def test_offboard_loss_on_the_ground_holds(rig):
+    sim, c = rig
+    task = await enter_offboard(sim, c, vel=(0.0, 0.0, 0.0))
+    task.cancel()
+    assert await sim.wait_for(lambda: sim.mode(0) != "OFFBOARD", 3.0)
+    assert sim.mode(0) == "HOLD" and sim.fleet.landed[0]
 
 
 async def test_auto_disarm_without_takeoff(rig):
