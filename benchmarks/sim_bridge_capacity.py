@@ -29,7 +29,7 @@ import time
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def grid_formation(n: int):
@@ -190,7 +190,7 @@ async def lockstep(n: int, sim_seconds: float, camera: bool) -> dict:
     sim = SimBridge(f, None, pp, speed=1.0, camera=camera)
     await sim.start()
     sim._task.cancel()  # we drive the clock
-    steps_per_sp = max(1, int(round(250 / 50)))
+    steps_per_sp = max(1, round(250 / 50))
     gen_cpu = 0.0
 
     async def run(steps: int, send_cmds: bool = False) -> None:

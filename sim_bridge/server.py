@@ -16,23 +16,29 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import asyncio  # noqa: E402
-import dataclasses  # noqa: E402
-import logging  # noqa: E402
-import math  # noqa: E402
-import socket  # noqa: E402
-import time  # noqa: E402
-from collections import Counter  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
+import asyncio
+import dataclasses
+import logging
+import math
+import socket
+import time
+from collections import Counter
+from dataclasses import dataclass
 
-import numpy as np  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
-from offboard.ports import PortPlan  # noqa: E402
-from sim_bridge import telemetry as tm  # noqa: E402
-from sim_bridge.params import ParamTable  # noqa: E402
-from sim_bridge.px4 import (ACCEPTED, DENIED, FAILED, Px4Vehicle, Setpoint,  # noqa: E402
-                            decode_setpoint)
+from offboard.ports import PortPlan
+from sim_bridge import telemetry as tm
+from sim_bridge.params import ParamTable
+from sim_bridge.px4 import (
+    ACCEPTED,
+    DENIED,
+    FAILED,
+    Px4Vehicle,
+    Setpoint,
+    decode_setpoint,
+)
 
 log = logging.getLogger("sim_bridge.server")
 
@@ -89,7 +95,7 @@ class Link(asyncio.DatagramProtocol):
     parser reset per datagram (a datagram is a unit: a truncated frame never merges into the next),
     and the peer-following remote address."""
 
-    def __init__(self, bridge: "SimBridge", k: int, kind: int, default_remote: tuple[str, int]):
+    def __init__(self, bridge: SimBridge, k: int, kind: int, default_remote: tuple[str, int]):
         self.bridge = bridge
         self.k = k
         self.kind = kind
@@ -297,7 +303,7 @@ class SimBridge:
         return changed
 
     # ---- lifecycle -----------------------------------------------------------------------------
-    async def __aenter__(self) -> "SimBridge":
+    async def __aenter__(self) -> SimBridge:
         await self.start()
         return self
 

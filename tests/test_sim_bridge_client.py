@@ -7,10 +7,10 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import asyncio  # noqa: E402
-import time  # noqa: E402
+import asyncio
+import time
 
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 TRIO_YAML = """\
 name: trio

@@ -7,11 +7,15 @@ import asyncio
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
-from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync, VelocityNedYaw
+from mavsdk.asyncio.plugins.offboard import (
+    AccelerationNed,
+    OffboardAsync,
+    VelocityNedYaw,
+)
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+from test_sim_bridge_client import trio
 
 from sim_bridge.server import SimBridge
-from test_sim_bridge_client import trio
 
 
 async def fresh_position_velocity(telemetry: TelemetryAsync, timeout: float = 3.0):

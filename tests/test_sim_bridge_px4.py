@@ -12,7 +12,13 @@ from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from sim_bridge import telemetry as tm
-from sim_bridge.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamTable, int_to_wire, wire_to_int
+from sim_bridge.params import (
+    MAV_PARAM_TYPE_INT32,
+    MAV_PARAM_TYPE_REAL32,
+    ParamTable,
+    int_to_wire,
+    wire_to_int,
+)
 from sim_bridge.px4 import Setpoint, decode_setpoint
 
 

@@ -12,12 +12,12 @@ import struct
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+from test_sim_bridge_client import OFFBOARD_MODE, Client, main_mode, trio
 
-from sim_bridge.server import SimBridge  # noqa: E402
-from test_sim_bridge_client import OFFBOARD_MODE, Client, main_mode, trio  # noqa: E402
+from sim_bridge.server import SimBridge
 
 VEL_NO_YAW, ACC_NO_YAW, POS_YAW = 3527, 3135, 2552
 HOLD_MODE = 50593792
