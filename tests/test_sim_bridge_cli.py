@@ -9,6 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
+import pytest
 from test_sim_bridge_client import Client
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,7 +23,8 @@ async def _start(*args):
         env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
-async def test_cli_prints_ports_serves_and_exits_on_sigterm(port_plan):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+async def test_cli_prints_ports_serves_and_exits_on_signal(port_plan, sig):
     proc = await _start("--port-offset", str(port_plan.offset), "--no-camera")
     lines = []
     try:
@@ -42,7 +44,7 @@ async def test_cli_prints_ports_serves_and_exits_on_sigterm(port_plan):
             assert hb.get_srcSystem() == 8 and hb.autopilot == 12
         finally:
             c.close()
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         assert await asyncio.wait_for(proc.wait(), 10) == 0
         assert b"stopped" in await proc.stdout.read()
     finally:
