@@ -9,20 +9,17 @@ from offboard.sim.scenario import load_scenario, scenario_paths
 
 
 @pytest.mark.parametrize("method", ["RK45", "LSODA"])
-def test_rk4_matches_solve_ivp_on_the_paper_plant(method, monkeypatch):
+def test_rk4_matches_solve_ivp_on_the_paper_plant(method):
     # Case 1: the nonlinear plant a = cos u + u + f(t, p, v); 0.25 s covers the largest inputs.
     sc = load_scenario(scenario_paths()["case1_static"])
     rk4 = run_scenario(sc, "ndo_backstepping", duration=0.25)
-    import offboard.sim.simulator as simulator
-
-    orig = simulator._ivp
-    monkeypatch.setattr(simulator, "_ivp", lambda *a: orig(*a[:6], method, *a[7:]))
-    ivp = run_scenario(sc, "ndo_backstepping", duration=0.25, integrator="solve_ivp")
+    ivp = run_scenario(sc, "ndo_backstepping", duration=0.25, integrator="solve_ivp", ivp_method=method)
     assert rk4.integrator == "rk4" and ivp.integrator == "solve_ivp"
     assert rk4.p.shape == ivp.p.shape
     moved = np.abs(rk4.p[-1] - rk4.p[0]).max()
     assert moved > 0.5                                  # the agents really moved
-    assert np.abs(rk4.p - ivp.p).max() < 1e-6 * max(1.0, moved) * 10
+    # measured: 4e-12 m / 2e-10 m/s (RK45), 6e-8 m / 2e-6 m/s (LSODA) after ~5 m of motion
+    assert np.abs(rk4.p - ivp.p).max() < 1e-6
     assert np.abs(rk4.v - ivp.v).max() < 1e-4
     np.testing.assert_allclose(rk4.bearing_error, ivp.bearing_error, atol=1e-6)
 

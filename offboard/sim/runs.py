@@ -14,7 +14,7 @@ from .simulator import SimResult, simulate
 def run_scenario(sc: Scenario, law: str, *, positions0: np.ndarray | None = None, gains: dict | None = None,
                  duration: float | None = None, dt: float | None = None, control_period: float | None = None,
                  integrator: str | None = None, progress: bool = False, label: str | None = None,
-                 alphadot: str | None = None) -> SimResult:
+                 alphadot: str | None = None, ivp_method: str = "RK45") -> SimResult:
     """Simulate ``sc`` under ``law`` (gains from the scenario unless given). ``positions0``
     (B, n, d) runs a batch of starts; other overrides shorten or refine a run."""
     edges = EdgeSet.for_agents(sc.formation)
@@ -31,7 +31,7 @@ def run_scenario(sc: Scenario, law: str, *, positions0: np.ndarray | None = None
     res = simulate(sc.formation, sc.plant, ctrl, edges, sc.leader_velocity, p0,
                    np.broadcast_to(sc.follower_velocities0[order], (batch,) + sc.follower_velocities0.shape),
                    dt=dt, duration=dur, control_period=tc, log_interval=sc.log_interval,
-                   integrator=integrator or sc.integrator, alphadot=alphadot or sc.alphadot,
+                   integrator=integrator or sc.integrator, alphadot=alphadot or sc.alphadot, ivp_method=ivp_method,
                    progress=None if bar is None else (lambda k, n: (setattr(bar, "total", n), bar.update(k))))
     if bar is not None:
         bar.close()
