@@ -8,8 +8,9 @@ leaders:
   velocity: {constant: [1, 1]}
 followers:
   # printed: eta3 = [2 1], eta4 = [3 1], eta5 = [0 2], eta6 = [3 3]; literal eta4 = eta2 (a
-  # collision at t = 0) and eta3 on the leaders' segment, so minus signs were lost. Our reading
-  # restores one minus in each of eta3 and eta4 (see docs/reproduction.md).
+  # collision at t = 0), so minus signs were lost. Of the 96 sign restorations with all agents
+  # >= 0.5 m apart we take the one with the smallest initial bearing error (5.0): minus signs on
+  # the x of eta4 and eta6 (see docs/reproduction.md).
   positions:
     3: [2, 1]
     4: [-3, 1]
