@@ -51,6 +51,20 @@ SCENARIO_REFERENCE = {
     "disturbance": Reference("constant", (0.5, 0.0, 0.0)),
 }
 DISTURBANCE_WIND_NED = (0.0, 2.0, 0.0)  # m/s steady wind for the disturbance scenario
+START_ALTITUDE_M = 5.0     # every daemon climbs here first (drone config start.altitude)
+LOWEST_ALTITUDE_M = 3.0    # a 3D formation flies with its lowest vehicle this high
+FOLLOWER_OFFSET_M = (2.0, 4.0)  # followers start this far (horizontally) from their target
+SPAWN_SPACING_M = 2.0
+MAX_SIM_LAG_S = 0.5  # warn beyond this: half the bearing age the demo lets daemons accept
+# Daemons run at the simulator's priority: niced daemons lose bearings (read late -> stale) as
+# soon as anything else loads the machine. Their start-up is staggered instead.
+DAEMON_NICE = 0
+LAUNCH_STAGGER_S = 0.4
+BEARING_MAX_AGE_S = 1.0  # drone-config default 0.5 s; see config_extra
+LINK_LOSS_S = 5.0        # drone-config default 3 s; see config_extra
+LOG_RATE_HZ = 10.0       # flight-log rows/s (default: every 50 Hz tick); the demo records truth itself
+CPU_PER_DAEMON = 0.12   # cores, measured (docs/demo.md)
+CPU_SIMULATOR = 0.3
 
 
 # ------------------------------------------------------------------------------------ analysis
@@ -275,18 +289,19 @@ class StatusPrinter:
             parts.append(f"{a}:{m}{'+' if armed[k] else '-'}{-pos[k, 2]:.0f}m{e}")
         return f"t={t:+5.1f}s " + " ".join(parts)
 
-    def show(self, t: float, modes, armed, pos, errs, lag: float = 0.0) -> None:
+    def show(self, t: float, modes, armed, pos, errs, rt: float = 1.0) -> None:
+        """``rt``: simulator seconds per wall second over the last second (1.0 = real time)."""
         if not self.enabled:
             return
         if self.tty:
             lines = self.line_per_vehicle(t, modes, armed, pos, errs)
-            lines[0] += f"  simulator lag {1000 * lag:.0f} ms"
+            lines[0] += f"  simulator at {rt:.2f} x real time"
             if self._drawn:
                 self.stream.write(f"\x1b[{self._drawn}F")
             self.stream.write("".join(f"\x1b[2K{ln}\n" for ln in lines))
             self._drawn = len(lines)
         else:
-            self.stream.write(self.compact(t, modes, armed, pos, errs) + f" lag{1000 * lag:.0f}ms\n")
+            self.stream.write(self.compact(t, modes, armed, pos, errs) + f" rt{rt:.2f}\n")
         self.stream.flush()
 
     def message(self, text: str) -> None:
@@ -332,7 +347,6 @@ def default_out_dir() -> Path:
 @dataclass
 class RunResult:
     trace: Trace
-    rows: list[FollowerRow]
     wall_s: float
     cpu: dict
     daemons: list[dict]
@@ -387,17 +401,6 @@ def reference_document(ref: Reference) -> dict:
     """The drone-config ``reference`` section for a NED Reference."""
     return {"profile": ref.profile, "velocity": list(ref.velocity), "amplitude": list(ref.amplitude),
             "period_s": ref.period_s, "frame": "ned"}
-
-
-START_ALTITUDE_M = 5.0     # every daemon climbs here first (drone config start.altitude)
-LOWEST_ALTITUDE_M = 3.0    # a 3D formation flies with its lowest vehicle this high
-FOLLOWER_OFFSET_M = (2.0, 4.0)  # followers start this far (horizontally) from their target
-SPAWN_SPACING_M = 2.0
-MAX_SIM_LAG_S = 0.5  # beyond this the bearings are older than the daemons accept (bearings.max_age_s)
-# Daemons run at the simulator's priority: niced daemons lose bearings (read late -> stale) as
-# soon as anything else loads the machine. Their start-up is staggered instead.
-DAEMON_NICE = 0
-LAUNCH_STAGGER_S = 0.4
 
 
 def formation_targets(f_ned: Formation) -> np.ndarray:
@@ -462,14 +465,13 @@ def default_lead(n: int) -> float:
     return 16.0 + (1.0 + LAUNCH_STAGGER_S) * n
 
 
-BEARING_MAX_AGE_S = 1.0  # drone-config default 0.5 s; see config_extra
-
-
 def config_extra(args) -> dict:
-    """Config sections the demo sets on top of the generator's defaults. Bearings may be up to
-    1 s old (the daemon's default is 0.5 s): on a loaded 2-core machine the simulator can fall a
-    few hundred ms behind the wall clock, and its camera stamps frames with simulator time."""
-    return {"start": {"altitude": START_ALTITUDE_M}, "bearings": {"max_age_s": BEARING_MAX_AGE_S}}
+    """Config sections the demo sets on top of the generator's defaults. The built-in simulator
+    runs its telemetry and camera on its own clock, which slows down when the machine is
+    overloaded (it re-bases rather than bursts); so bearings may be up to 1 s old (daemon default
+    0.5 s) and HEARTBEAT may pause up to 5 s (default 3 s) before a daemon calls the link lost."""
+    return {"start": {"altitude": START_ALTITUDE_M}, "bearings": {"max_age_s": BEARING_MAX_AGE_S},
+            "timeouts": {"link_loss_s": LINK_LOSS_S}, "log": {"rate_hz": LOG_RATE_HZ}}
 
 
 async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, status: StatusPrinter) -> RunResult:
@@ -481,7 +483,10 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
     ids = f_ned.ids
     n = f_ned.n
     ref = SCENARIO_REFERENCE[args.scenario]
-    world, targets = build_world(formation, f_ned, args)
+    try:
+        world, targets = build_world(formation, f_ned, args)
+    except FormationError as exc:
+        raise DemoError(f"--formation: {exc} (the demo needs leader_positions)") from None
     start_pos = leader_start_positions(f_ned, world, targets)
     cfg_paths = write_swarm_configs(out / "configs", fpath, port_offset=offset, law=args.law,
                                     setpoint=args.setpoint, reference=reference_document(ref),
@@ -491,6 +496,7 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
     lead = args.lead if args.lead is not None else default_lead(n)
     swarm = Swarm(grace=5.0)
     samples_t, samples_p, samples_v, lags = [], [], [], []
+    sim_clock: list[tuple[float, float]] = []  # (wall monotonic, simulator seconds)
     crashed: list[str] = []
     interrupted = False
     cpu_last: dict[str, float] = {}
@@ -518,6 +524,7 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
                 samples_p.append(sim.fleet.pos.copy())
                 samples_v.append(sim.fleet.vel.copy())
                 lags.append(now - sim.wall_time(sim.t))  # simulator clock behind the wall clock, s
+                sim_clock.append((time.monotonic(), sim.t))
                 if time.monotonic() >= next_status:
                     next_status = time.monotonic() + 1.0
                     for c in swarm.running():
@@ -525,8 +532,10 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
                         if v is not None:
                             cpu_last[c.name] = v
                     errs = agent_bearing_errors(f_ned, samples_p[-1][None])[0]
+                    w = sim_clock[-min(len(sim_clock), 11)]  # the last second
+                    rt = (sim_clock[-1][1] - w[1]) / (sim_clock[-1][0] - w[0]) if sim_clock[-1][0] > w[0] else 1.0
                     status.show(now - start_at, [sim.mode(k) for k in range(n)], [sim.armed(k) for k in range(n)],
-                                samples_p[-1], errs, lags[-1])
+                                samples_p[-1], errs, rt)
                 bad = swarm.failed()
                 if bad:
                     crashed = [c.name for c in bad]
@@ -557,13 +566,15 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
     v0 = np.array([ref.v0(x) for x in t[keep]]) if keep.any() else np.zeros((0, 3))
     trace = Trace(t[keep], np.asarray(samples_p)[keep], np.asarray(samples_v)[keep], v0)
     daemon_cpu = sum(d["cpu_s"] or 0.0 for d in daemons)
+    rt_factor = ((sim_clock[-1][1] - sim_clock[0][1]) / (sim_clock[-1][0] - sim_clock[0][0])
+                 if len(sim_clock) > 1 and sim_clock[-1][0] > sim_clock[0][0] else None)
     cpu = {"wall_s": wall, "simulator_and_demo_cpu_s": sim_cpu, "daemons_cpu_s": daemon_cpu,
            "cores_used": (sim_cpu + daemon_cpu) / wall if wall > 0 else None,
            "per_daemon_percent": 100.0 * daemon_cpu / max(len(daemons), 1) / wall if wall > 0 else None,
            "simulator_percent": 100.0 * sim_cpu / wall if wall > 0 else None,
-           "simulator_max_lag_s": max_lag, "simulator_stalls": stalls, "simulator_lag_p95_s": float(np.percentile(lags, 95)) if lags else None,
+           "simulator_realtime_factor": rt_factor, "simulator_max_lag_s": max_lag, "simulator_stalls": stalls, "simulator_lag_p95_s": float(np.percentile(lags, 95)) if lags else None,
            "cpu_count": os.cpu_count(), "load_average_1min_at_end": os.getloadavg()[0]}
-    return RunResult(trace, [], wall, cpu, daemons, crashed, interrupted)
+    return RunResult(trace, wall, cpu, daemons, crashed, interrupted)
 
 
 def _print_table(rows: list[FollowerRow], bound: float, final_window: float) -> None:
@@ -584,6 +595,10 @@ async def _main(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     bound = DEFAULT_EDGE_BOUND if args.bound is None else args.bound
     status = StatusPrinter(formation, enabled=not args.quiet)
+    need = CPU_SIMULATOR + CPU_PER_DAEMON * formation.n
+    if need > (os.cpu_count() or 1):
+        status.message(f"offboard demo: note: {formation.n} daemons need about {need:.1f} cores, this machine "
+                       f"has {os.cpu_count()}; the simulator may fall behind real time")
     status.message(f"offboard demo: {formation.name} ({len(formation.leaders)} leaders, "
                    f"{formation.n - len(formation.leaders)} followers), scenario {args.scenario}, law {args.law}, "
                    f"{args.setpoint} setpoints, bearing noise {args.noise_deg:g} deg -> {out}")
@@ -634,12 +649,15 @@ def report(args, f_ned: Formation, res: RunResult, out: Path, edge_bound: float)
     c = res.cpu
     print(f"run {c['wall_s']:.1f} s wall; CPU: simulator+demo {c['simulator_percent']:.0f} % of a core, "
           f"daemons {c['per_daemon_percent']:.0f} % each ({c['cores_used']:.2f} of {c['cpu_count']} cores in all); "
-          f"simulator worst lag {1000 * c['simulator_max_lag_s']:.0f} ms")
+          f"simulator ran at {c['simulator_realtime_factor'] or 0:.3f} x real time (worst lag "
+          f"{1000 * c['simulator_max_lag_s']:.0f} ms)")
     print(f"wrote {', '.join(p.name for p in files + [out / 'summary.json'])} to {out}")
-    if c["simulator_max_lag_s"] > MAX_SIM_LAG_S:
-        print(f"offboard demo: WARNING: the simulator fell {c['simulator_max_lag_s']:.1f} s behind real time "
+    behind = (1.0 - (c["simulator_realtime_factor"] or 1.0)) * c["wall_s"]
+    if c["simulator_max_lag_s"] > MAX_SIM_LAG_S or behind > MAX_SIM_LAG_S:
+        print(f"offboard demo: WARNING: the simulator fell {max(c['simulator_max_lag_s'], behind):.1f} s behind real time "
               f"(load average {c['load_average_1min_at_end']:.1f} on {c['cpu_count']} cores): the machine is "
-              f"overloaded; bearings arrive stale and the daemons hold. Close other programs and run again",
+              f"overloaded: telemetry slows down (daemons may see link losses), bearings arrive late. "
+              f"Close other programs and run again",
               file=sys.stderr)
     for d in res.daemons:
         if d["stderr_tail"]:

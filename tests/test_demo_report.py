@@ -1,0 +1,108 @@
+"""offboard.demo's pure parts: per-follower metrics and the convergence criterion on synthetic
+truth traces, the port check and the formation lookup (no processes, no sockets beyond a bind)."""
+
+import math
+import socket
+
+import numpy as np
+import pytest
+
+from offboard.demo import (DemoError, Trace, agent_bearing_errors, choose_port_offset, convergence_time,
+                           follower_table, formation_targets, resolve_formation, spawn_positions, table_text,
+                           write_figures, write_table_csv)
+from offboard.formation_file import load_formation
+from offboard.ports import PortPlan, find_free_offset
+
+
+def _cube():
+    return load_formation(resolve_formation("cube")).to_frame("ned")
+
+
+def _trace(f, start, end, T=101, duration=10.0):
+    """Positions moving linearly from ``start`` to ``end`` over t in [-2, duration]."""
+    t = np.linspace(-2.0, duration, T)
+    s = np.clip((t - t[0]) / (duration / 2 - t[0]), 0, 1)[:, None, None]
+    pos = start[None] + s * (end - start)[None]
+    vel = np.gradient(pos, t, axis=0)
+    return Trace(t, pos, vel, np.zeros((T, 3)))
+
+
+def test_followers_that_reach_the_target_converge_and_a_stray_one_does_not():
+    f = _cube()
+    target = formation_targets(f)
+    start = spawn_positions(f, target, seed=3)
+    start[:, 2] = -5.0
+    tr = _trace(f, start, target)
+    rows = follower_table(f, tr, 0.05, 2.0)
+    assert [r.id for r in rows] == list(f.followers)
+    assert all(r.converged for r in rows)
+    assert all(r.final_bearing_error < 1e-9 and r.final_velocity_error < 1e-9 for r in rows)
+    assert all(0.0 < r.convergence_time <= 5.0 for r in rows)  # reached the target at t = 5 s
+    # follower 8 (4 edges) ends 1 m off its place: it and only followers sharing an edge with it fail
+    k8 = f.index(8)
+    end = target.copy()
+    end[k8] += (1.0, 0.0, 0.0)
+    rows = {r.id: r for r in follower_table(f, _trace(f, start, end), 0.05, 2.0)}
+    assert not rows[8].converged and rows[8].edges == 4 and math.isinf(rows[8].convergence_time)
+    assert rows[8].worst_per_edge > 0.05
+    for a, r in rows.items():
+        if a != 8 and a not in f.neighbours(8):
+            assert r.converged
+
+
+def test_agent_bearing_errors_sum_over_incident_edges():
+    f = _cube()
+    p = formation_targets(f)
+    assert np.allclose(agent_bearing_errors(f, p[None]), 0.0)
+    q = p.copy()
+    q[f.index(6)] += (0.7, 0.3, 0.0)            # move follower 6 sideways (across both its edges)
+    e = agent_bearing_errors(f, q[None])[0]
+    touching = {a for i, j in f.edges for a in (f.ids[i], f.ids[j]) if 6 in (f.ids[i], f.ids[j])}
+    assert e[f.index(6)] > 0
+    for a in f.ids:
+        assert (e[f.index(a)] > 1e-6) == (a in touching)
+
+
+def test_convergence_time_semantics():
+    t = np.arange(6.0)
+    err = np.array([[1.0, 1.0], [0.5, 0.0], [0.05, 0.0], [0.2, 0.0], [0.01, 0.0], [0.01, 0.5]])
+    ct = convergence_time(t, err, 0.1)
+    assert ct[0] == 4.0 and math.isinf(ct[1])   # back above at the very end: never
+
+
+def test_report_files(tmp_path):
+    f = _cube()
+    target = formation_targets(f)
+    start = spawn_positions(f, target, seed=1)
+    tr = _trace(f, start, target)
+    rows = follower_table(f, tr, 0.3, 2.0)
+    write_table_csv(tmp_path / "t.csv", rows)
+    assert len((tmp_path / "t.csv").read_text().strip().splitlines()) == 1 + 6
+    assert table_text(rows, 0.3, 2.0).count("\n") == 2 + 6
+    for p in write_figures(tmp_path, f, tr, 0.3, "test"):
+        assert p.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_spawn_keeps_followers_off_target_and_apart():
+    f = _cube()
+    target = formation_targets(f)
+    sp = spawn_positions(f, target, seed=7)
+    assert np.all(sp[:, 2] == 0.0)
+    d = np.linalg.norm(sp[f.follower_idx, :2] - target[f.follower_idx, :2], axis=1)
+    assert np.all((d >= 2.0 - 1e-9) & (d <= 4.0 + 1e-9))
+    xy = sp[:, :2]
+    gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 99
+    assert gaps.min() >= 2.0 - 1e-9
+    assert target[:, 2].max() == pytest.approx(-3.0)  # lowest vehicle 3 m up
+
+
+def test_port_check_names_the_busy_port_and_unknown_formation():
+    off = find_free_offset(8)
+    busy = PortPlan(off).camera(5)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", busy))
+        with pytest.raises(DemoError, match=f"UDP port {busy} on 127.0.0.1 is busy"):
+            choose_port_offset(off, 8)
+    assert choose_port_offset(off, 8) == off
+    with pytest.raises(DemoError, match="--formation: 'hexagon'"):
+        resolve_formation("hexagon")
