@@ -60,6 +60,7 @@ MAX_SIM_LAG_S = 0.5  # warn beyond this: half the bearing age the demo lets daem
 # soon as anything else loads the machine. Their start-up is staggered instead.
 DAEMON_NICE = 0
 LAUNCH_STAGGER_S = 0.4
+DAEMON_COMMAND = [sys.executable, "-m", "offboard.cli", "run"]  # + CONFIG --start-at T --duration S
 BEARING_MAX_AGE_S = 1.0  # drone-config default 0.5 s; see config_extra
 LINK_LOSS_S = 5.0        # drone-config default 3 s; see config_extra
 LOG_RATE_HZ = 10.0       # flight-log rows/s (default: every 50 Hz tick); the demo records truth itself
@@ -507,8 +508,7 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
         start_at = time.time() + lead
         try:
             for a in ids:
-                argv = [sys.executable, "-m", "offboard.cli", "run", str(by_id[a]), "--start-at", f"{start_at:.3f}",
-                        "--duration", f"{args.duration:g}"]
+                argv = [*DAEMON_COMMAND, str(by_id[a]), "--start-at", f"{start_at:.3f}", "--duration", f"{args.duration:g}"]
                 await swarm.start(f"daemon{a}", argv, out / "daemons", nice=DAEMON_NICE)
                 await asyncio.sleep(LAUNCH_STAGGER_S)  # spread the imports' CPU burst (~1.5 CPU-s each)
             status.message(f"offboard demo: {n} daemons started (ports offset {offset}); formation start in "

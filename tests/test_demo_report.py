@@ -106,3 +106,29 @@ def test_port_check_names_the_busy_port_and_unknown_formation():
     assert choose_port_offset(off, 8) == off
     with pytest.raises(DemoError, match="--formation: 'hexagon'"):
         resolve_formation("hexagon")
+
+
+def test_a_crashing_daemon_fails_the_demo_with_its_stderr_tail(tmp_path, monkeypatch, capsys):
+    """The demo's own crash path, in-process: daemon 3 dies at once, the others would run for a
+    minute; the demo must stop them, show daemon 3's stderr and exit 1."""
+    import sys
+
+    from offboard import cli, demo
+
+    code = ("import sys, time\n"
+            "if sys.argv[1].endswith('drone3.yaml'):\n"
+            "    sys.stderr.write('Traceback: boom in vehicle 3\\n'); sys.exit(3)\n"
+            "time.sleep(60)\n")
+    monkeypatch.setattr(demo, "DAEMON_COMMAND", [sys.executable, "-c", code])
+    monkeypatch.setattr(demo, "LAUNCH_STAGGER_S", 0.0)
+    monkeypatch.setattr(sys, "argv", list(sys.argv))  # cli.main rewrites sys.argv
+    rc = cli.main(["demo", "--formation", "pentagon", "--duration", "20", "--quiet", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "boom in vehicle 3" in err and "daemon3" in err and "FAILED" in err
+    import json
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["crashed"] == ["daemon3"]
+    exits = {d["name"]: d["exit"] for d in summary["daemons"]}
+    assert exits["daemon3"] == "exit status 3"
+    assert all(v == "killed by SIGTERM" for k, v in exits.items() if k != "daemon3")
