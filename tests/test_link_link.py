@@ -176,3 +176,23 @@ async def test_serial_over_a_pty():
         await link.close()
         os.close(master)
         os.close(slave)
+
+
+async def test_own_heartbeat_task(port_plan):
+    from offboard.mavlink.link import send_heartbeats
+
+    client, vehicle = await pair(port_plan)
+    try:
+        vehicle.send(heartbeat(vehicle))  # the udpin side learns its peer
+        q = vehicle.subscribe(["HEARTBEAT"])
+        await asyncio.sleep(0.05)
+        task = asyncio.create_task(send_heartbeats(client, period=0.05))
+        hbs = [await next_of(q) for _ in range(3)]
+        task.cancel()
+        assert all(h.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER and h.autopilot == mavlink2.MAV_AUTOPILOT_INVALID
+                   and h.get_srcComponent() == 191 for h in hbs)
+        await client.close()
+        assert len(client.autopilots) == 1 and 1 in client.autopilots  # the vehicle's, not our own
+    finally:
+        await client.close()
+        await vehicle.close()
