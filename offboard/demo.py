@@ -345,6 +345,19 @@ def default_out_dir() -> Path:
 
 # ------------------------------------------------------------------------------------ the run
 
+class _Stopping:
+    """``async with``: stop an already started simulator on the way out."""
+
+    def __init__(self, sim):
+        self.sim = sim
+
+    async def __aenter__(self):
+        return self.sim
+
+    async def __aexit__(self, *exc) -> None:
+        await self.sim.stop()
+
+
 @dataclass
 class RunResult:
     trace: Trace
@@ -477,7 +490,7 @@ def config_extra(args) -> dict:
 
 async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, status: StatusPrinter) -> RunResult:
     from .config import write_swarm_configs
-    from .swarm import Swarm, proc_cpu_seconds, self_cpu_seconds
+    from .swarm import Swarm, children_cpu_seconds, proc_cpu_seconds, self_cpu_seconds
     from sim_bridge.server import SimBridge
 
     f_ned = formation.embed_3d().to_frame("ned")
@@ -501,10 +514,14 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
     crashed: list[str] = []
     interrupted = False
     cpu_last: dict[str, float] = {}
-    wall0, cpu0 = time.monotonic(), self_cpu_seconds()
+    wall0, cpu0, child0 = time.monotonic(), self_cpu_seconds(), children_cpu_seconds()
     # built right before it starts: its camera clock (UNIX stamps on bearings) starts at construction
     sim = SimBridge(formation, world, PortPlan(offset), speed=1.0, seed=args.seed)
-    async with sim:
+    try:
+        await sim.start()
+    except OSError as exc:
+        raise DemoError(f"{exc} (another program took a port after the check; run again)") from None
+    async with _Stopping(sim):
         start_at = time.time() + lead
         try:
             for a in ids:
@@ -555,6 +572,7 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
         stalls = int(getattr(sim, "stalls", 0))
     wall = time.monotonic() - wall0
     sim_cpu = self_cpu_seconds() - cpu0
+    reaped_cpu = children_cpu_seconds() - child0  # exact, once every daemon has been waited for
     daemons = []
     for c in swarm.children:
         summary = c.last_json()
@@ -565,7 +583,7 @@ async def _fly(args, formation: Formation, fpath: Path, out: Path, offset: int, 
     keep = t <= args.duration + 1e-9
     v0 = np.array([ref.v0(x) for x in t[keep]]) if keep.any() else np.zeros((0, 3))
     trace = Trace(t[keep], np.asarray(samples_p)[keep], np.asarray(samples_v)[keep], v0)
-    daemon_cpu = sum(d["cpu_s"] or 0.0 for d in daemons)
+    daemon_cpu = reaped_cpu if not swarm.running() else sum(d["cpu_s"] or 0.0 for d in daemons)
     rt_factor = ((sim_clock[-1][1] - sim_clock[0][1]) / (sim_clock[-1][0] - sim_clock[0][0])
                  if len(sim_clock) > 1 and sim_clock[-1][0] > sim_clock[0][0] else None)
     cpu = {"wall_s": wall, "simulator_and_demo_cpu_s": sim_cpu, "daemons_cpu_s": daemon_cpu,
