@@ -13,7 +13,6 @@ for the horizontal (x, y, yaw) and vertical (z) parts. Pure numpy/Python, no I/O
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -168,19 +167,64 @@ def compose(xy_sp, z_sp) -> Setpoint:
                     None if math.isnan(y) else y, None if math.isnan(yr) else yr)
 
 
+_NAN3 = (math.nan, math.nan, math.nan)
+# columns of a delay-line row: px py pz vx vy vz ax ay az yaw yaw_rate (NaN = not controlled)
+_XY_COLS = np.array([0, 1, 3, 4, 6, 7, 9, 10])  # the horizontal part of a setpoint (with yaw)
+_Z_COLS = np.array([2, 5, 8])
+_KIND_BY_NAME = {"position": SetpointKind.POSITION, "velocity": SetpointKind.VELOCITY,
+                 "acceleration": SetpointKind.ACCELERATION, "none": SetpointKind.NONE}
+
+
+def _three(x) -> tuple:
+    if x is None:
+        return _NAN3
+    if type(x) is np.ndarray and x.shape == (3,):
+        return tuple(x.tolist())
+    return tuple(np.asarray(x, dtype=float).reshape(3).tolist())
+
+
+def _row(sp) -> tuple[float, ...]:
+    """``_normalised`` as one flat row of 11 floats (the delay line's storage)."""
+    kind = sp.kind
+    kind = _KIND_BY_NAME.get(kind) if type(kind) is str else None
+    if kind is None:
+        kind = as_kind(sp.kind)
+    pos = _NAN3 if kind in (SetpointKind.VELOCITY, SetpointKind.ACCELERATION) else _three(sp.pos)
+    vel = _NAN3 if kind == SetpointKind.ACCELERATION else _three(sp.vel)
+    acc = _three(sp.acc)
+    y = math.nan if sp.yaw is None else float(sp.yaw)
+    yr = math.nan if sp.yaw_rate is None else float(sp.yaw_rate)
+    return (*pos, *vel, *acc, y, yr)
+
+
+def kinds_of(rows: np.ndarray) -> np.ndarray:
+    """SetpointKind per composed row (m, 11): the highest loop any axis uses (as ``compose``)."""
+    fin = np.isfinite(rows)
+    has_p, has_v, has_a = fin[:, 0:3].any(1), fin[:, 3:6].any(1), fin[:, 6:9].any(1)
+    return np.where(has_p, int(SetpointKind.POSITION),
+                    np.where(has_v, int(SetpointKind.VELOCITY),
+                             np.where(has_a, int(SetpointKind.ACCELERATION), int(SetpointKind.NONE))))
+
+
 class DelayLine:
     """Delays setpoints of ``n`` vehicles: the horizontal part of a setpoint pushed at time t takes
     effect at t + delay_s_xy, its vertical part at t + delay_s_z.
 
     ``push(t, k, sp)``: sp is any object with kind (SetpointKind or name), pos, vel, acc, yaw,
     yaw_rate. ``due(t)`` -> [(k, Setpoint)] to pass to ``Fleet.command_setpoint`` (each vehicle at
-    most once, only when its effective setpoint changed). ``clear(k)`` drops vehicle k's pending
-    setpoints (call it when the vehicle leaves OFFBOARD, so a stale setpoint cannot override HOLD).
-    Disabled or zero delay: a pushed setpoint is due at once.
+    most once, only when its effective setpoint changed); ``due_arrays(t)`` -> (ks, kinds, rows) the
+    same for ``Fleet.command_rows`` without per-vehicle objects. ``clear(k)`` drops vehicle k's
+    pending setpoints (call it when the vehicle leaves OFFBOARD, so a stale setpoint cannot override
+    HOLD). Disabled or zero delay: a pushed setpoint is due at once.
 
     ``origin_ned`` (n, 3), optional: setpoints are pushed in each vehicle's LOCAL_NED (as received
     over MAVLink) and released in the physics' world NED: position += origin_ned[k] (the home).
     ``WorldConfig.make_delay_line()`` passes the homes, so the server must not add them again.
+
+    Storage (vectorised over vehicles): one array of pending entries in push order (time, vehicle,
+    sequence number, 11 values) and per vehicle the composed row in effect plus the sequence numbers
+    of the entries its horizontal and vertical parts come from. ``due`` selects, per part, each
+    vehicle's newest entry old enough in one pass, and drops entries older than both parts in effect.
     """
 
     def __init__(self, n: int, delay_s_xy: float = 0.15, delay_s_z: float = 0.03, enabled: bool = True,
@@ -191,9 +235,14 @@ class DelayLine:
         self.enabled = bool(enabled)
         self.d_xy = float(delay_s_xy) if enabled else 0.0
         self.d_z = float(delay_s_z) if enabled else 0.0
-        self._queue: list[deque] = [deque() for _ in range(self.n)]
-        self._cur: list[list] = [[None, None] for _ in range(self.n)]  # (xy entry, z entry) in effect
-        self._pending: set[int] = set()
+        self._new: list[tuple] = []          # pushed since the last due(): (t, k, seq, 11 values)
+        self._seq_next = 0
+        self._t = np.empty(0)                # pending entries, push order
+        self._k = np.empty(0, dtype=np.int64)
+        self._seq = np.empty(0, dtype=np.int64)
+        self._rows = np.empty((0, 11))
+        self._cur = np.full((self.n, 11), np.nan)              # composed row in effect (LOCAL_NED)
+        self._cur_seq = np.full((self.n, 2), -1, dtype=np.int64)  # (xy, z) entry in effect, -1 none
 
     @classmethod
     def from_params(cls, n: int, params: DelayParams, origin_ned: np.ndarray | None = None) -> "DelayLine":
@@ -202,37 +251,76 @@ class DelayLine:
     def push(self, t: float, k: int, sp) -> None:
         if not 0 <= k < self.n:
             raise IndexError(f"DelayLine: vehicle {k} out of range (n = {self.n})")
-        self._queue[k].append((float(t), sp))
-        self._pending.add(k)
+        self._new.append((float(t), k, self._seq_next, *_row(sp)))
+        self._seq_next += 1
 
     def clear(self, k: int) -> None:
-        self._queue[k].clear()
-        self._cur[k] = [None, None]
-        self._pending.discard(k)
+        self._merge()
+        keep = self._k != k
+        self._t, self._k, self._seq, self._rows = self._t[keep], self._k[keep], self._seq[keep], self._rows[keep]
+        self._cur[k] = np.nan
+        self._cur_seq[k] = -1
+
+    def _merge(self) -> None:
+        if not self._new:
+            return
+        a = np.array(self._new, dtype=float)
+        self._new = []
+        self._t = np.concatenate([self._t, a[:, 0]])
+        self._k = np.concatenate([self._k, a[:, 1].astype(np.int64)])
+        self._seq = np.concatenate([self._seq, a[:, 2].astype(np.int64)])
+        self._rows = np.concatenate([self._rows, a[:, 3:]])
+
+    def due_arrays(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Vehicles whose effective setpoint changed at ``t``: (ks ascending, SetpointKind ints, rows
+        (m, 11) world NED: px py pz vx vy vz ax ay az yaw yaw_rate, NaN = not controlled); None if none."""
+        self._merge()
+        if not self._t.size:
+            return None
+        eps = 1e-9
+        changed = np.zeros(self.n, dtype=bool)
+        for part, delay, cols in ((0, self.d_xy, _XY_COLS), (1, self.d_z, _Z_COLS)):
+            idx = np.flatnonzero(self._t <= t - delay + eps)
+            if not idx.size:
+                continue
+            rev = idx[::-1]
+            ks, first = np.unique(self._k[rev], return_index=True)
+            sel = rev[first]  # per vehicle its newest (last pushed) entry old enough for this part
+            new = self._seq[sel] > self._cur_seq[ks, part]
+            if not new.any():
+                continue
+            ks, sel = ks[new], sel[new]
+            self._cur_seq[ks, part] = self._seq[sel]
+            self._cur[ks[:, None], cols] = self._rows[sel[:, None], cols]
+            changed[ks] = True
+        # entries no newer than both parts in effect can never be selected again
+        oldest = self._cur_seq.min(axis=1)
+        keep = self._seq > oldest[self._k]
+        if not keep.all():
+            self._t, self._k, self._seq, self._rows = self._t[keep], self._k[keep], self._seq[keep], self._rows[keep]
+        # until both parts exist nothing is released: a setpoint missing an axis would free it
+        ks = np.flatnonzero(changed & (oldest >= 0))
+        if not ks.size:
+            return None
+        rows = self._cur[ks]
+        kinds = kinds_of(rows)
+        if self.origin is not None:
+            rows[:, 0:3] += self.origin[ks]  # NaN axes stay NaN
+        return ks, kinds, rows
 
     def due(self, t: float) -> list[tuple[int, Setpoint]]:
+        r = self.due_arrays(t)
+        if r is None:
+            return []
         out = []
-        eps = 1e-9
-        for k in sorted(self._pending):
-            q = self._queue[k]
-            cur = self._cur[k]
-            old = (cur[0], cur[1])
-            for entry in q:  # time order: keep the newest entry old enough for each part
-                if entry[0] <= t - self.d_xy + eps:
-                    cur[0] = entry
-                if entry[0] <= t - self.d_z + eps:
-                    cur[1] = entry
-            if cur[0] is not None and cur[1] is not None:
-                oldest = min(cur[0][0], cur[1][0])
-                while q and q[0][0] < oldest:
-                    q.popleft()
-            if q and q[-1] is cur[0] and q[-1] is cur[1]:
-                self._pending.discard(k)
-            # until both parts exist nothing is released: a setpoint missing an axis would free it
-            if cur[0] is None or cur[1] is None or (cur[0] is old[0] and cur[1] is old[1]):
-                continue
-            sp = compose(cur[0][1], cur[1][1])
-            if self.origin is not None and sp.pos is not None:
-                sp = Setpoint(sp.kind, sp.pos + self.origin[k], sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
-            out.append((k, sp))
+        for k, kind, row in zip(r[0].tolist(), r[1].tolist(), r[2]):
+            out.append((k, setpoint_of_row(kind, row)))
         return out
+
+
+def setpoint_of_row(kind: int, row: np.ndarray) -> Setpoint:
+    """A physics Setpoint from a delay-line row (groups without a finite value -> None)."""
+    none = lambda a: None if not np.any(np.isfinite(a)) else a  # noqa: E731
+    y, yr = float(row[9]), float(row[10])
+    return Setpoint(SetpointKind(kind), none(row[0:3].copy()), none(row[3:6].copy()), none(row[6:9].copy()),
+                    None if math.isnan(y) else y, None if math.isnan(yr) else yr)

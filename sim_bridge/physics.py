@@ -296,6 +296,37 @@ class Fleet:
         """``command`` from any object with kind, pos, vel, acc, yaw, yaw_rate attributes."""
         self.command(k, sp.kind, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
 
+    def command_rows(self, ks: np.ndarray, kinds: np.ndarray, rows: np.ndarray) -> None:
+        """``command`` for many vehicles at once: ``ks`` (m,) distinct vehicle indices, ``kinds`` (m,)
+        SetpointKind ints, ``rows`` (m, 11) world NED px py pz vx vy vz ax ay az yaw yaw_rate (NaN =
+        not controlled; the DelayLine's ``due_arrays`` output). Same rules as ``command``."""
+        ks = np.asarray(ks, dtype=np.int64)
+        kinds = np.asarray(kinds)
+        rows = np.asarray(rows, dtype=float)
+        if np.isinf(rows).any():
+            bad = int(ks[np.flatnonzero(np.isinf(rows).any(axis=1))[0]])
+            raise ValueError(f"vehicle {bad}: setpoint is infinite")
+        none = kinds == int(SetpointKind.NONE)
+        for k in ks[none].tolist():  # "no setpoint": hold, as command() (rare)
+            self.command(k, SetpointKind.NONE)
+        if none.any():
+            ks, kinds, rows = ks[~none], kinds[~none], rows[~none]
+        if not ks.size:
+            return
+        p, v, a = rows[:, 0:3].copy(), rows[:, 3:6].copy(), rows[:, 6:9]
+        p[(kinds == int(SetpointKind.VELOCITY)) | (kinds == int(SetpointKind.ACCELERATION))] = np.nan
+        v[kinds == int(SetpointKind.ACCELERATION)] = np.nan
+        self.kind[ks] = kinds
+        self.task[ks] = int(Task.SETPOINT)
+        self.pos_sp[ks], self.vel_sp[ks], self.acc_sp[ks] = p, v, a
+        self._vz_up[ks] = self.limits.mpc_z_vel_max_up
+        y, yr = rows[:, 9], rows[:, 10]
+        has_y = np.isfinite(y)
+        has_yr = ~has_y & np.isfinite(yr)
+        self.yaw_sp[ks] = np.where(has_y, wrap_pi(np.where(has_y, y, 0.0)), np.where(has_yr, np.nan, self.yaw[ks]))
+        self.yaw_rate_sp[ks] = np.where(has_yr, yr, np.nan)
+        self._dirty = True
+
     def _set_yaw(self, k: int, y: float, yr: float) -> None:
         self._dirty = True
         if math.isfinite(y):

@@ -410,12 +410,16 @@ class SimBridge:
         dt = self.dt
         t_next = (self.steps + 1) * dt
         parts = self.parts
-        for k, sp in parts.delay.due(t_next):
-            v = self.vehicles[k]
-            if v.mode == "OFFBOARD" and v.armed:
-                self.fleet.command_setpoint(k, sp)
-            else:
-                self._leave_offboard(k)
+        released = parts.delay.due_arrays(t_next)
+        if released is not None:
+            ks, kinds, rows = released
+            vehicles = self.vehicles
+            ok = np.array([vehicles[k].mode == "OFFBOARD" for k in ks.tolist()]) & self.fleet.armed[ks]
+            if not ok.all():  # released after the vehicle left OFFBOARD: drop, clear its line
+                for k in ks[~ok].tolist():
+                    self._leave_offboard(k)
+                ks, kinds, rows = ks[ok], kinds[ok], rows[ok]
+            self.fleet.command_rows(ks, kinds, rows)
         events = self.fleet.step(dt)
         self.steps += 1
         self.t = t_next

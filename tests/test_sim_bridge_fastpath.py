@@ -1,0 +1,178 @@
+"""The simulator's fast paths give exactly what the straightforward code gives.
+
+The vectorised DelayLine against the per-vehicle reference it replaced (kept here verbatim),
+Fleet.command_rows against Fleet.command_setpoint.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import math
+from collections import deque
+
+import numpy as np
+import pytest
+
+from sim_bridge.estimator import DelayLine, compose
+from sim_bridge.physics import Fleet, Setpoint, SetpointKind, VehicleLimits
+from sim_bridge.px4 import Setpoint as Px4Setpoint
+
+
+# ---------------------------------------------------------------- reference delay line (pre-vectorisation)
+
+class ReferenceDelayLine:
+    """Delays setpoints of ``n`` vehicles: the horizontal part of a setpoint pushed at time t takes
+    effect at t + delay_s_xy, its vertical part at t + delay_s_z.
+
+    ``push(t, k, sp)``: sp is any object with kind (SetpointKind or name), pos, vel, acc, yaw,
+    yaw_rate. ``due(t)`` -> [(k, Setpoint)] to pass to ``Fleet.command_setpoint`` (each vehicle at
+    most once, only when its effective setpoint changed). ``clear(k)`` drops vehicle k's pending
+    setpoints (call it when the vehicle leaves OFFBOARD, so a stale setpoint cannot override HOLD).
+    Disabled or zero delay: a pushed setpoint is due at once.
+
+    ``origin_ned`` (n, 3), optional: setpoints are pushed in each vehicle's LOCAL_NED (as received
+    over MAVLink) and released in the physics' world NED: position += origin_ned[k] (the home).
+    ``WorldConfig.make_delay_line()`` passes the homes, so the server must not add them again.
+    """
+
+    def __init__(self, n: int, delay_s_xy: float = 0.15, delay_s_z: float = 0.03, enabled: bool = True,
+                 origin_ned: np.ndarray | None = None):
+        pass
+        self.n = int(n)
+        self.origin = None if origin_ned is None else np.array(origin_ned, dtype=float).reshape(self.n, 3)
+        self.enabled = bool(enabled)
+        self.d_xy = float(delay_s_xy) if enabled else 0.0
+        self.d_z = float(delay_s_z) if enabled else 0.0
+        self._queue: list[deque] = [deque() for _ in range(self.n)]
+        self._cur: list[list] = [[None, None] for _ in range(self.n)]  # (xy entry, z entry) in effect
+        self._pending: set[int] = set()
+
+
+    def push(self, t: float, k: int, sp) -> None:
+        if not 0 <= k < self.n:
+            raise IndexError(f"DelayLine: vehicle {k} out of range (n = {self.n})")
+        self._queue[k].append((float(t), sp))
+        self._pending.add(k)
+
+    def clear(self, k: int) -> None:
+        self._queue[k].clear()
+        self._cur[k] = [None, None]
+        self._pending.discard(k)
+
+    def due(self, t: float) -> list[tuple[int, Setpoint]]:
+        out = []
+        eps = 1e-9
+        for k in sorted(self._pending):
+            q = self._queue[k]
+            cur = self._cur[k]
+            old = (cur[0], cur[1])
+            for entry in q:  # time order: keep the newest entry old enough for each part
+                if entry[0] <= t - self.d_xy + eps:
+                    cur[0] = entry
+                if entry[0] <= t - self.d_z + eps:
+                    cur[1] = entry
+            if cur[0] is not None and cur[1] is not None:
+                oldest = min(cur[0][0], cur[1][0])
+                while q and q[0][0] < oldest:
+                    q.popleft()
+            if q and q[-1] is cur[0] and q[-1] is cur[1]:
+                self._pending.discard(k)
+            # until both parts exist nothing is released: a setpoint missing an axis would free it
+            if cur[0] is None or cur[1] is None or (cur[0] is old[0] and cur[1] is old[1]):
+                continue
+            sp = compose(cur[0][1], cur[1][1])
+            if self.origin is not None and sp.pos is not None:
+                sp = Setpoint(sp.kind, sp.pos + self.origin[k], sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+            out.append((k, sp))
+        return out
+
+
+def random_setpoint(rng) -> Px4Setpoint:
+    """A random setpoint as px4.decode_setpoint produces them (all three groups possible)."""
+    g = lambda p: np.round(rng.normal(size=3), 2) if rng.random() < p else None  # noqa: E731
+    while True:
+        pos, vel, acc = g(0.4), g(0.6), g(0.3)
+        if pos is not None or vel is not None or acc is not None:
+            break
+    kind = "position" if pos is not None else ("velocity" if vel is not None else "acceleration")
+    yaw = float(rng.normal()) if rng.random() < 0.3 else None
+    yr = float(rng.normal()) if yaw is None and rng.random() < 0.3 else None
+    return Px4Setpoint(kind, pos, vel, acc, yaw, yr)
+
+
+def same_setpoint(a: Setpoint, b: Setpoint) -> bool:
+    if SetpointKind(int(a.kind)) != SetpointKind(int(b.kind)):
+        return False
+    for x, y in ((a.pos, b.pos), (a.vel, b.vel), (a.acc, b.acc)):
+        if (x is None) != (y is None):
+            return False
+        if x is not None and not np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True):
+            return False
+    return a.yaw == b.yaw and a.yaw_rate == b.yaw_rate
+
+
+@pytest.mark.parametrize("seed, d_xy, d_z", [(0, 0.15, 0.03), (1, 0.03, 0.15), (2, 0.0, 0.0), (3, 0.1, 0.1)])
+def test_vectorised_delay_line_releases_what_the_reference_releases(seed, d_xy, d_z):
+    rng = np.random.default_rng(seed)
+    n = 7
+    origin = rng.normal(size=(n, 3)) * 10
+    fast = DelayLine(n, d_xy, d_z, origin_ned=origin)
+    ref = ReferenceDelayLine(n, d_xy, d_z, origin_ned=origin)
+    released = 0
+    for step in range(1500):
+        t = step * 0.004
+        for k in range(n):
+            if rng.random() < 0.08 + 0.3 * (k == 0):  # vehicle 0 floods, others at ~20 Hz
+                for _ in range(1 + int(rng.random() < 0.1)):  # sometimes two in one step
+                    sp = random_setpoint(rng)
+                    fast.push(t, k, sp)
+                    ref.push(t, k, sp)
+            if rng.random() < 0.002:
+                fast.clear(k)
+                ref.clear(k)
+        a, b = fast.due(t + 0.004), ref.due(t + 0.004)
+        assert [k for k, _ in a] == [k for k, _ in b], f"t={t}"
+        assert all(same_setpoint(x, y) for (_, x), (_, y) in zip(a, b)), f"t={t}: {a} != {b}"
+        released += len(a)
+    assert released > 1000
+    assert len(fast._t) < 80  # only entries younger than the delay stay: the line does not grow
+
+
+def test_compose_agrees_with_the_delay_line_rows():
+    xy = Px4Setpoint("velocity", None, np.array([1.0, 2.0, 3.0]), None, 0.5, None)
+    z = Px4Setpoint("position", np.array([5.0, 6.0, -7.0]), None, None, None, None)
+    line = DelayLine(1, 0.5, 0.2)
+    line.push(0.0, 0, xy)
+    line.push(0.4, 0, z)
+    (_, sp), = line.due(0.6)
+    assert same_setpoint(sp, compose(xy, z))
+
+
+def test_command_rows_sets_the_state_command_setpoint_sets():
+    rng = np.random.default_rng(5)
+    n = 6
+    pos = np.column_stack([np.arange(n) * 5.0, np.zeros(n), np.full(n, -10.0)])
+    f1 = Fleet(n, VehicleLimits(), pos, np.ones(n, bool))
+    f2 = Fleet(n, VehicleLimits(), pos, np.ones(n, bool))
+    line = DelayLine(n, 0.0, 0.0)
+    for rnd in range(30):
+        for k in range(n):
+            if rng.random() < 0.7:
+                sp = random_setpoint(rng)
+                if rnd % 7 == 3 and k == 2:
+                    sp = Px4Setpoint("position", np.array([1.0, 2.0, -3.0]), None, None, 7.0, None)  # wraps
+                line.push(rnd, k, sp)
+        ks, kinds, rows = line.due_arrays(rnd)
+        f1.command_rows(ks, kinds, rows)
+        for k, kind, row in zip(ks.tolist(), kinds.tolist(), rows):
+            from sim_bridge.estimator import setpoint_of_row
+            f2.command_setpoint(k, setpoint_of_row(kind, row))
+        for name in ("kind", "task", "pos_sp", "vel_sp", "acc_sp", "yaw_sp", "yaw_rate_sp", "_vz_up"):
+            np.testing.assert_array_equal(getattr(f1, name), getattr(f2, name), err_msg=name)
+        f1.step(0.004)
+        f2.step(0.004)
+    with pytest.raises(ValueError, match="vehicle 3"):
+        f1.command_rows(np.array([3]), np.array([2]), np.array([[np.nan] * 3 + [math.inf, 0, 0] + [np.nan] * 5]))
