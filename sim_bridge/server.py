@@ -174,6 +174,31 @@ class Link(asyncio.DatagramProtocol):
         elif self.transport is not None and not self.transport.is_closing():
             self.transport.sendto(buf, self.remote())
 
+    def send_frames(self, frames: list[bytes]) -> None:
+        """Frames already encoded with this link's next sequence numbers: advance the codec's
+        sequence and send them batched exactly as ``write`` + ``flush`` would."""
+        mav = self.mav
+        n = len(frames)
+        mav.seq = (mav.seq + n) % 256
+        mav.total_packets_sent += n
+        mav.total_bytes_sent += sum(map(len, frames))
+        self.counters["sent"] += n
+        parts: list[bytes] = []
+        size = 0
+        for f in frames:
+            if size + len(f) > MAX_DATAGRAM and parts:
+                self._send_datagram(b"".join(parts))
+                parts, size = [], 0
+            parts.append(f)
+            size += len(f)
+        if parts:
+            self._send_datagram(b"".join(parts))
+
+    def _send_datagram(self, data: bytes) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.sendto(data, self.remote())
+            self.counters["datagrams_sent"] += 1
+
     def flush(self) -> None:
         """Send the frames collected since the last flush as one datagram (PX4 batches frames too)."""
         if self.batch and self.transport is not None and not self.transport.is_closing():
@@ -284,6 +309,8 @@ class SimBridge:
         self.schedule = tm.StreamSchedule(2 * self.n, [tm.ONBOARD_RATES, tm.GCS_RATES] * self.n,
                                           rng=np.random.default_rng(seed))
         self._att_cache: tuple[int, np.ndarray] | None = None
+        # telemetry through sim_bridge.wire's batched encoder; False: pymavlink per message (same bytes)
+        self.fast_telemetry = True
 
     def _push_limits_to_params(self) -> None:
         limits = self.fleet.limits
@@ -432,22 +459,56 @@ class SimBridge:
             return
         links, cols = self.schedule.due(t)
         if len(links) and self.links:
-            snap = self.snapshot()
-            used = []
-            for li, c in zip(links.tolist(), cols.tolist()):
-                k, kind = divmod(li, 2)
-                ln = self.links[k][kind]
-                if ln.batch is None:
-                    ln.batch = bytearray()
-                    used.append(ln)
-                tm.send(ln.mav, tm.STREAMS[c], k, snap, self.vehicles[k],
-                        self.counters[k]["bad_frames"] + self.counters[k]["malformed"])
-            for ln in used:
-                ln.flush()
-                ln.batch = None
+            if self.fast_telemetry:
+                self._send_telemetry(links, cols, self.snapshot())
+            else:
+                self._send_telemetry_reference(links, cols, self.snapshot())
         if self.links:
             for k, datagram in parts.camera_due(t, self.wall_time(t)):
                 self.links[k][OFFBOARD_LINK].transport.sendto(datagram, (self.host, self.port_plan.camera(k)))
+
+    def _send_telemetry_reference(self, links: np.ndarray, cols: np.ndarray, snap: tm.Snapshot) -> None:
+        """The due streams through pymavlink, one message at a time (``fast_telemetry = False``;
+        the fast path's reference)."""
+        used = []
+        for li, c in zip(links.tolist(), cols.tolist()):
+            k, kind = divmod(li, 2)
+            ln = self.links[k][kind]
+            if ln.batch is None:
+                ln.batch = bytearray()
+                used.append(ln)
+            tm.send(ln.mav, tm.STREAMS[c], k, snap, self.vehicles[k],
+                    self.counters[k]["bad_frames"] + self.counters[k]["malformed"])
+        for ln in used:
+            ln.flush()
+            ln.batch = None
+
+    def _send_telemetry(self, links: np.ndarray, cols: np.ndarray, snap: tm.Snapshot) -> None:
+        """The due streams (``links`` ascending, ``cols`` ascending per link, as StreamSchedule.due
+        gives them): every message type encoded for all its links at once (sim_bridge.wire), the
+        same bytes, sequence numbers and datagrams as ``_send_telemetry_reference``."""
+        m = len(links)
+        starts = np.flatnonzero(np.r_[True, links[1:] != links[:-1]])
+        counts = np.diff(np.r_[starts, m])
+        run = np.repeat(np.arange(len(starts)), counts)
+        used = [self.links[li >> 1][li & 1] for li in links[starts].tolist()]
+        seq = np.array([ln.mav.seq for ln in used])[run] + (np.arange(m) - starts[run])
+        ks = links >> 1
+        frames: list = [None] * m
+        for c in np.unique(cols).tolist():
+            idx = np.flatnonzero(cols == c)
+            kk = ks[idx]
+            msg_id = tm.STREAMS[c]
+            enc = tm.ENCODERS[msg_id]
+            errors = None
+            if msg_id == tm.SYS_STATUS:
+                cs = self.counters
+                errors = np.array([cs[k]["bad_frames"] + cs[k]["malformed"] for k in kk.tolist()])
+            rec = tm.fill(msg_id, enc.payloads(len(idx)), snap, kk, self.vehicles, errors)
+            for i, f in zip(idx.tolist(), enc.frames(rec, seq[idx], kk + 1, AUTOPILOT_COMPONENT)):
+                frames[i] = f
+        for ln, s, cnt in zip(used, starts.tolist(), counts.tolist()):
+            ln.send_frames(frames[s:s + cnt])
 
     def wall_time(self, t: float) -> float:
         """UNIX time stamped on camera frames for sim time ``t``: the start time plus sim seconds

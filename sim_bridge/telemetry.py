@@ -8,10 +8,17 @@ several PX4 SITL instances. GLOBAL_POSITION_INT is home lat/lon/alt plus that lo
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
 import math
 from functools import cached_property
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sim_bridge.wire import FrameEncoder
 
 HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 30, 31
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, HIL_STATE_QUATERNION = 32, 33, 115
@@ -61,9 +68,13 @@ class Snapshot:
         return np.asarray(q, float), np.asarray(euler, float)
 
     @cached_property
+    def local_array(self) -> np.ndarray:
+        """(n, 6) x, y, z, vx, vy, vz of the estimate in each vehicle's own local frame."""
+        return np.hstack([self.est_pos - self.origin, self.est_vel])
+
+    @cached_property
     def local(self) -> list:
-        """rows x, y, z, vx, vy, vz of the estimate in each vehicle's own local frame."""
-        return np.hstack([self.est_pos - self.origin, self.est_vel]).tolist()
+        return self.local_array.tolist()
 
     def _global(self, pos_local, vel):
         lat0 = np.radians(self.home_lla[:, 0])
@@ -73,19 +84,32 @@ class Snapshot:
         return np.column_stack([
             np.round(lat * 1e7), np.round(lon * 1e7), np.round(alt * 1000), np.round(-pos_local[:, 2] * 1000),
             np.clip(np.round(vel * 100), -32768, 32767)[:, 0], np.clip(np.round(vel * 100), -32768, 32767)[:, 1],
-            np.clip(np.round(vel * 100), -32768, 32767)[:, 2]]).astype(np.int64).tolist()
+            np.clip(np.round(vel * 100), -32768, 32767)[:, 2]]).astype(np.int64)
 
     @cached_property
-    def global_est(self) -> list:
+    def global_est_array(self) -> np.ndarray:
+        """(n, 7) int64: lat, lon (degE7), alt, relative_alt (mm), vx, vy, vz (cm/s) of the estimate."""
         return self._global(self.est_pos - self.origin, self.est_vel)
 
     @cached_property
-    def global_truth(self) -> list:
+    def global_est(self) -> list:
+        return self.global_est_array.tolist()
+
+    @cached_property
+    def global_truth_array(self) -> np.ndarray:
         return self._global(np.asarray(self.fleet.pos, float) - self.origin, np.asarray(self.fleet.vel, float))
 
     @cached_property
+    def global_truth(self) -> list:
+        return self.global_truth_array.tolist()
+
+    @cached_property
+    def heading_array(self) -> np.ndarray:
+        return (np.round(np.degrees(np.mod(np.asarray(self.fleet.yaw, float), 2 * np.pi)) * 100) % 36000).astype(int)
+
+    @cached_property
     def heading_cdeg(self) -> list:
-        return (np.round(np.degrees(np.mod(np.asarray(self.fleet.yaw, float), 2 * np.pi)) * 100) % 36000).astype(int).tolist()
+        return self.heading_array.tolist()
 
     @cached_property
     def rates(self) -> list:
@@ -93,12 +117,16 @@ class Snapshot:
         return np.column_stack([np.zeros_like(yr), np.zeros_like(yr), yr]).tolist()
 
     @cached_property
-    def accel_mg(self) -> list:
+    def accel_mg_array(self) -> np.ndarray:
         """Specific force in body axes, milli-g (HIL_STATE_QUATERNION)."""
         q, _ = self.attitude
         f = np.asarray(self.fleet.acc, float) - np.array([0.0, 0.0, 9.80665])
         body = np.einsum("nji,nj->ni", quat_to_dcm(q), f)
-        return np.clip(np.round(body / 9.80665 * 1000), -32768, 32767).astype(int).tolist()
+        return np.clip(np.round(body / 9.80665 * 1000), -32768, 32767).astype(int)
+
+    @cached_property
+    def accel_mg(self) -> list:
+        return self.accel_mg_array.tolist()
 
 
 def quat_to_dcm(q: np.ndarray) -> np.ndarray:
@@ -150,6 +178,81 @@ def send(mav, msg_id: int, k: int, snap: Snapshot, vehicle, errors: int = 0) -> 
     else:
         return False
     return True
+
+
+# ------------------------------------------------------------------ batched encoding (the hot path)
+
+_CLASSES = {HEARTBEAT: mavlink2.MAVLink_heartbeat_message, SYS_STATUS: mavlink2.MAVLink_sys_status_message,
+            ATTITUDE: mavlink2.MAVLink_attitude_message,
+            ATTITUDE_QUATERNION: mavlink2.MAVLink_attitude_quaternion_message,
+            LOCAL_POSITION_NED: mavlink2.MAVLink_local_position_ned_message,
+            GLOBAL_POSITION_INT: mavlink2.MAVLink_global_position_int_message,
+            HIL_STATE_QUATERNION: mavlink2.MAVLink_hil_state_quaternion_message,
+            HOME_POSITION: mavlink2.MAVLink_home_position_message,
+            EXTENDED_SYS_STATE: mavlink2.MAVLink_extended_sys_state_message}
+ENCODERS = {m: FrameEncoder(c) for m, c in _CLASSES.items()}  # every stream in STREAMS
+
+
+def fill(msg_id: int, rec: np.ndarray, snap: Snapshot, ks: np.ndarray, vehicles, errors: np.ndarray) -> np.ndarray:
+    """The payload records of stream ``msg_id`` for vehicles ``ks`` (one row each): the values
+    ``send`` gives pymavlink, vectorised. ``errors`` (len(ks),) is SYS_STATUS errors_comm."""
+    if msg_id == LOCAL_POSITION_NED:
+        loc = snap.local_array[ks]
+        rec["time_boot_ms"] = snap.time_boot_ms
+        for i, f in enumerate(("x", "y", "z", "vx", "vy", "vz")):
+            rec[f] = loc[:, i]
+    elif msg_id == ATTITUDE_QUATERNION:
+        q = snap.attitude[0][ks]
+        rec["time_boot_ms"] = snap.time_boot_ms
+        for i, f in enumerate(("q1", "q2", "q3", "q4")):
+            rec[f] = q[:, i]
+        rec["yawspeed"] = np.asarray(snap.fleet.yaw_rate, float)[ks]
+    elif msg_id == ATTITUDE:
+        e = snap.attitude[1][ks]
+        rec["time_boot_ms"] = snap.time_boot_ms
+        rec["roll"], rec["pitch"], rec["yaw"] = e[:, 0], e[:, 1], e[:, 2]
+        rec["yawspeed"] = np.asarray(snap.fleet.yaw_rate, float)[ks]
+    elif msg_id == GLOBAL_POSITION_INT:
+        g = snap.global_est_array[ks]
+        rec["time_boot_ms"] = snap.time_boot_ms
+        for i, f in enumerate(("lat", "lon", "alt", "relative_alt", "vx", "vy", "vz")):
+            rec[f] = g[:, i]
+        rec["hdg"] = snap.heading_array[ks]
+    elif msg_id == HEARTBEAT:
+        vs = [vehicles[k] for k in ks.tolist()]
+        rec["type"], rec["autopilot"], rec["mavlink_version"] = 2, 12, 3
+        rec["base_mode"] = [v.base_mode() for v in vs]
+        rec["custom_mode"] = [v.custom_mode() for v in vs]
+        rec["system_status"] = [v.system_status() for v in vs]
+    elif msg_id == SYS_STATUS:
+        for f in ("onboard_control_sensors_present", "onboard_control_sensors_enabled",
+                  "onboard_control_sensors_health"):
+            rec[f] = SENSORS
+        rec["load"], rec["voltage_battery"], rec["current_battery"], rec["battery_remaining"] = 150, 16200, 500, 100
+        rec["errors_comm"] = np.minimum(errors, 65535)
+    elif msg_id == EXTENDED_SYS_STATE:
+        rec["landed_state"] = [vehicles[k].landed_state() for k in ks.tolist()]
+    elif msg_id == HOME_POSITION:
+        h = snap.home_lla[ks]
+        rec["latitude"] = np.round(h[:, 0] * 1e7)
+        rec["longitude"] = np.round(h[:, 1] * 1e7)
+        rec["altitude"] = np.round(h[:, 2] * 1000)
+        rec["q"][:, 0] = 1.0
+        rec["time_usec"] = int(snap.t * 1e6)
+    elif msg_id == HIL_STATE_QUATERNION:
+        g = snap.global_truth_array[ks]
+        rec["time_usec"] = int(snap.t * 1e6)
+        rec["attitude_quaternion"] = snap.attitude[0][ks]
+        rec["yawspeed"] = np.asarray(snap.fleet.yaw_rate, float)[ks]
+        rec["lat"], rec["lon"], rec["alt"] = g[:, 0], g[:, 1], g[:, 2]
+        rec["vx"], rec["vy"], rec["vz"] = g[:, 4], g[:, 5], g[:, 6]
+        tas = [int(min(65535, math.hypot(*v))) for v in g[:, 4:7].tolist()]  # as send(); stream off by default
+        rec["ind_airspeed"] = rec["true_airspeed"] = tas
+        a = snap.accel_mg_array[ks]
+        rec["xacc"], rec["yacc"], rec["zacc"] = a[:, 0], a[:, 1], a[:, 2]
+    else:
+        raise KeyError(f"no batched encoder for message {msg_id}")
+    return rec
 
 
 class StreamSchedule:

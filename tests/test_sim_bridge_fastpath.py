@@ -176,3 +176,149 @@ def test_command_rows_sets_the_state_command_setpoint_sets():
         f2.step(0.004)
     with pytest.raises(ValueError, match="vehicle 3"):
         f1.command_rows(np.array([3]), np.array([2]), np.array([[np.nan] * 3 + [math.inf, 0, 0] + [np.nan] * 5]))
+
+
+# ---------------------------------------------------------------- telemetry encoder vs pymavlink
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from sim_bridge import telemetry as tm  # noqa: E402
+from sim_bridge.wire import FrameEncoder  # noqa: E402
+
+_NP_RANGES = {"u1": (0, 255), "i1": (-128, 127), "u2": (0, 65535), "i2": (-32768, 32767),
+              "u4": (0, 2**32 - 1), "i4": (-2**31, 2**31 - 1), "u8": (0, 2**63 - 1), "i8": (-2**62, 2**62)}
+
+
+def random_fields(cls, enc: FrameEncoder, rng, zero_tail: bool) -> dict:
+    """Random values per field (fieldnames order); ``zero_tail``: the wire-last fields are zero,
+    so MAVLink 2 truncates the payload."""
+    vals = {}
+    wire = list(cls.ordered_fieldnames)
+    zeros = set(wire[len(wire) // 2:]) if zero_tail else set()
+    for name in wire:
+        dt = enc.dtype.fields[name][0]
+        base, shape = (dt.base, dt.shape) if dt.shape else (dt, ())
+        count = int(np.prod(shape)) if shape else 1
+
+        def one():
+            if name in zeros or rng.random() < 0.15:
+                return 0.0 if base.kind == "f" else 0
+            if base.kind == "f":
+                return float(rng.normal() * 10.0 ** int(rng.integers(-3, 4)))
+            lo, hi = _NP_RANGES[base.str.lstrip("<>|")]
+            return int(rng.integers(lo, hi, endpoint=True))
+        vals[name] = [one() for _ in range(count)] if shape else one()
+    return vals
+
+
+@pytest.mark.parametrize("msg_id", tm.STREAMS)
+def test_frame_encoder_gives_pymavlinks_bytes(msg_id):
+    cls = tm._CLASSES[msg_id]
+    enc = tm.ENCODERS[msg_id]
+    rng = np.random.default_rng(msg_id)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    m = 300
+    rows = [random_fields(cls, enc, rng, zero_tail=bool(i % 3 == 0)) for i in range(m)]
+    rows[0] = {name: ([0] * len(v) if isinstance(v, list) else 0) for name, v in rows[0].items()}  # all zero
+    sysids = rng.integers(1, 251, m)
+    seqs = np.arange(m) + 200  # wraps at 256
+    expected = []
+    for i, r in enumerate(rows):
+        mav.srcSystem, mav.seq = int(sysids[i]), int(seqs[i]) % 256
+        expected.append(cls(*[r[f] for f in cls.fieldnames]).pack(mav))
+    rec = enc.payloads(m)
+    for name in cls.ordered_fieldnames:
+        rec[name] = [r[name] for r in rows]
+    got = enc.frames(rec, seqs, sysids, 1)
+    assert got == expected
+    assert len({len(f) for f in got}) > 1  # some were truncated
+    # and pymavlink reads them back
+    parser = mavlink2.MAVLink(None)
+    assert all(parser.decode(bytearray(f)).get_msgId() == msg_id for f in got)
+
+
+# ---------------------------------------------------------------- the server's datagrams, fast vs reference
+
+import asyncio  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from offboard.formation_file import load_formation  # noqa: E402
+from sim_bridge.server import SimBridge  # noqa: E402
+
+CUBE = Path(__file__).resolve().parents[1] / "configs" / "formations" / "cube.yaml"
+
+
+class Capture(asyncio.DatagramProtocol):
+    def __init__(self, port: int, log: list):
+        self.port, self.log = port, log
+
+    def datagram_received(self, data, addr):
+        self.log.append((self.port, addr[1], data))
+
+
+async def capture_run(port_plan, fast: bool) -> list:
+    f = load_formation(CUBE)
+    n = f.n
+    loop = asyncio.get_running_loop()
+    log: list = []
+    sinks = []
+    for port in [port_plan.client_offboard(k) for k in range(n)] + [port_plan.gcs()]:
+        tr, _ = await loop.create_datagram_endpoint(lambda p=port: Capture(p, log), local_addr=("127.0.0.1", port))
+        sinks.append(tr)
+    enc = mavlink2.MAVLink(None, srcSystem=245, srcComponent=190)
+    sim = SimBridge(f, None, port_plan, speed=1.0, camera=False, seed=3)
+    sim.fast_telemetry = fast
+    await sim.start()
+    sim._task.cancel()  # the test drives the clock: identical runs
+    try:
+        async def deliver(k: int, frame: bytes, counter: str) -> None:
+            before = sim.counters[k][counter]
+            sinks[k].sendto(frame, ("127.0.0.1", port_plan.vehicle_offboard(k)))
+            for _ in range(2000):
+                if sim.counters[k][counter] > before:
+                    return
+                await asyncio.sleep(0.0005)
+            raise AssertionError(f"vehicle {k}: {counter} not received")
+
+        for i in range(1250):
+            if i % 5 == 0:
+                for k in range(n - 1):  # the last vehicle stays on the ground
+                    sp = enc.set_position_target_local_ned_encode(0, k + 1, 1, 1, 3527, 0, 0, 0, 0.5 + 0.01 * (i % 3),
+                                                                  0.0, -1.0 - 0.1 * k, 0, 0, 0, 0, 0.1 * k)
+                    await deliver(k, sp.pack(enc), "setpoints")
+            if i == 270:
+                for k in range(n - 1):
+                    await deliver(k, enc.command_long_encode(k + 1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0).pack(enc), "commands")
+                    await deliver(k, enc.command_long_encode(k + 1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(enc), "commands")
+                await deliver(1, enc.command_long_encode(2, 1, 511, 0, tm.HIL_STATE_QUATERNION, 20000, 0, 0, 0, 0, 0)
+                              .pack(enc), "commands")
+                await deliver(2, enc.command_long_encode(3, 1, 511, 0, tm.ATTITUDE, 4000, 0, 0, 0, 0, 0).pack(enc),
+                              "commands")
+            sim._step()
+            await asyncio.sleep(0)
+        await asyncio.sleep(0.05)
+        assert all(sim.mode(k) == "OFFBOARD" and sim.armed(k) for k in range(n - 1))
+        assert sim.fleet.pos[0, 2] < -0.2  # lifted off (3 s spool-up)
+    finally:
+        await sim.stop()
+        for tr in sinks:
+            tr.close()
+        await asyncio.sleep(0.05)  # let the transports close before the next run binds the ports
+    return log
+
+
+async def test_fast_telemetry_sends_the_reference_datagrams(port_plan):
+    fast = await capture_run(port_plan, True)
+    ref = await capture_run(port_plan, False)
+    by_port = lambda log: {p: [d for q, _, d in log if q == p] for p in {q for q, _, _ in log}}  # noqa: E731
+    a, b = by_port(fast), by_port(ref)
+    assert set(a) == set(b) and len(a) == 9
+    for p in a:
+        assert a[p] == b[p], f"port {p}"
+    # and the streams are there: HIL_STATE_QUATERNION (turned on) and sequence numbers wrapped
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    msgs = [m for d in a[port_plan.client_offboard(1)] for m in (parser.parse_buffer(d) or [])]
+    types = {m.get_type() for m in msgs}
+    assert {"HIL_STATE_QUATERNION", "LOCAL_POSITION_NED", "COMMAND_ACK", "HEARTBEAT"} <= types
+    assert len(msgs) > 300 and all(m.get_type() != "BAD_DATA" for m in msgs)
