@@ -59,7 +59,7 @@ class ControlConfig:
     setpoint: str = "velocity"
     gains: dict = field(default_factory=dict)  # user overrides only
     leader_kp: float = 1.0
-    min_neighbours: int = 1
+    min_neighbours: int = 2  # one bearing (or parallel ones) does not fix a position
 
     def controller_gains(self, limits: Limits) -> dict:
         """Daemon defaults, overridden by the config, plus the protection limits from ``limits``."""
@@ -355,7 +355,7 @@ def config_from_dict(data: dict, base_dir: str | Path = ".", source: str = "<mem
 def swarm_documents(formation_path: str | Path, *, port_offset: int = 0, law: str = "ndo_backstepping",
                     setpoint: str = "velocity", rate_hz: float = 50.0, gains: dict | None = None,
                     reference: dict | None = None, on_stop: str = "hold", log_dir: str = "logs",
-                    start_positions: dict | None = None, homes=None, altitude: float = 5.0,
+                    start_positions: dict | None = None, homes=None, altitude: float = 5.0, scale: float = 1.0,
                     extra: dict | None = None, host: str = "127.0.0.1",
                     formation_ref: str | None = None) -> list[dict]:
     """Config documents for every agent of a formation flown by the built-in simulator or PX4
@@ -364,7 +364,8 @@ def swarm_documents(formation_path: str | Path, *, port_offset: int = 0, law: st
     ``start_positions``: {agent id: local NED point} for leaders; or ``homes`` (n, 3): the world
     NED origin of each vehicle's LOCAL_NED frame (the simulator's ``world.home_ned``), from which
     each leader's start position is computed as its place in the formation's target shape lifted
-    so that the lowest agent flies at ``altitude``. ``extra``: sections merged into every
+    so that the lowest agent flies at ``altitude``, after scaling it by ``scale`` (bearings are
+    scale-free: the leaders' separation sets the formation's size). ``extra``: sections merged into every
     document (e.g. {"limits": {...}}). ``formation_ref``: the path written into the documents
     (default: the absolute formation path).
     """
@@ -373,7 +374,7 @@ def swarm_documents(formation_path: str | Path, *, port_offset: int = 0, law: st
     plan = PortPlan(port_offset)
     f = load_formation(formation_path)
     if homes is not None and start_positions is None:
-        shape = f.embed_3d().to_frame("ned").target()
+        shape = scale * f.embed_3d().to_frame("ned").target()
         shape[:, 2] += -altitude - shape[:, 2].max()
         homes = np.asarray(homes, float).reshape(f.n, 3)
         start_positions = {a: (shape[k] - homes[k]).round(6).tolist() for k, a in enumerate(f.ids) if f.is_leader(a)}

@@ -580,8 +580,9 @@ class Daemon:
     def summary(self) -> dict:
         h = self.outcome.history
         tail = [r for r in h if r[0] >= (h[-1][0] - 2.0)] if h else []
-        be = float(np.nanmean([r[1] for r in tail])) if tail else math.nan
-        ve = float(np.nanmean([r[2] for r in tail])) if tail else math.nan
+        finite_mean = lambda xs: float(np.mean(xs)) if xs else math.nan  # noqa: E731
+        be = finite_mean([r[1] for r in tail if math.isfinite(r[1])])
+        ve = finite_mean([r[2] for r in tail if math.isfinite(r[2])])
         conv = None
         for idx in range(len(h) - 1, -1, -1):  # last time the error was above the threshold
             if not (h[idx][1] < CONVERGENCE_THRESHOLD):

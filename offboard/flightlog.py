@@ -89,7 +89,8 @@ class FlightLog:
         k = len(self.neighbours)
         g = np.full((k, 3), np.nan) if g is None else np.asarray(g, float).reshape(k, 3)
         g_ok = np.zeros(k, bool) if g_ok is None else np.asarray(g_ok, bool).reshape(k)
-        vals = [t, t_mission, mode, bool(armed), state, *vec(pos), *vec(vel), int(g_ok.sum())]
+        stamp = lambda x: "" if x is None else f"{float(x):.3f}"  # noqa: E731 -- ms, not 6 digits of UNIX time
+        vals = [stamp(t), stamp(t_mission), mode, bool(armed), state, *vec(pos), *vec(vel), int(g_ok.sum())]
         for r in range(k):
             vals += [*g[r], bool(g_ok[r])]
         vals += [bearing_error, velocity_error, *vec(v0), *vec(alpha), *vec(ehat), sp_kind, *vec(sp), event]

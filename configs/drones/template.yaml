@@ -20,7 +20,7 @@ control:
   setpoint: velocity           # velocity: v0 + alpha | acceleration: the full law's u
   gains: {}                    # overrides of the daemon's gains (docs/daemon.md), e.g. {k1: 0.6, k2: 1.5}
   leader_kp: 1.0               # 1/s: leader feedback on its reference position (and of every hold)
-  min_neighbours: 1            # fewer valid bearings than this for timeouts.bearing_loss_s -> hold
+  min_neighbours: 2            # fewer valid bearings than this for timeouts.bearing_loss_s -> hold
 
 limits:                        # applied to every setpoint (safety envelope)
   max_speed: 3.0               # m/s, vector norm
