@@ -39,6 +39,7 @@ from sim_bridge.px4 import (
     Setpoint,
     decode_setpoint,
 )
+from sim_bridge.wire import decode_set_position_target_local_ned
 
 log = logging.getLogger("sim_bridge.server")
 
@@ -121,6 +122,20 @@ class Link(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr) -> None:
         self.counters["datagrams"] += 1
+        if data[:1] == b"\xfd":
+            fast = decode_set_position_target_local_ned(data)
+            if fast is not None:  # the hot path: one valid setpoint frame, decoded without pymavlink
+                f = fast[2]
+                self.counters["frames"] += 1
+                self.peer = (addr[0], addr[1])
+                self.peer_seen = time.monotonic()
+                try:
+                    self.bridge._handle_setpoint(self, f[13], f[14], f[15], f[12], f[1], f[2], f[3], f[4], f[5],
+                                                 f[6], f[7], f[8], f[9], f[10], f[11])
+                except Exception:
+                    self.counters["handler_errors"] += 1
+                    log.exception("vehicle %d: error handling SET_POSITION_TARGET_LOCAL_NED", self.k + 1)
+                return
         p = self.parser
         try:
             if len(data) > 11 and data[0] == 0xFD and len(data) == data[1] + 12 + (13 if data[2] & 1 else 0):
@@ -545,32 +560,8 @@ class SimBridge:
         typ = m.get_type()
         k = link.k
         if typ == "SET_POSITION_TARGET_LOCAL_NED":
-            if not self._for_me(link, m.target_system, m.target_component, False):
-                return
-            v = self.vehicles[k]
-            key = None
-            if m.coordinate_frame == 1:
-                key = (m.type_mask, m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw, m.yaw_rate)
-                if key == self._pushed_key[k] and v.mode == "OFFBOARD" and v.armed:
-                    # the same setpoint again (MAVSDK re-sends every 50 ms): proof of life only,
-                    # the delay line already holds it
-                    link.counters["setpoints"] += 1
-                    v.on_setpoint(self.t, v.last_setpoint, apply=False)
-                    return
-            body = self.body_to_ned(k) if m.coordinate_frame == 8 else None
-            sp = decode_setpoint(m.coordinate_frame, m.type_mask, (m.x, m.y, m.z), (m.vx, m.vy, m.vz),
-                                 (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate, body)
-            if isinstance(sp, str):
-                link.counters["setpoints_ignored"] += 1
-                self.vehicles[k].ignored_setpoints += 1
-                log.debug("vehicle %d: setpoint ignored: %s", k + 1, sp)
-                return
-            link.counters["setpoints"] += 1
-            self._handling_key = key
-            try:
-                v.on_setpoint(self.t, sp)
-            finally:
-                self._handling_key = None
+            self._handle_setpoint(link, m.target_system, m.target_component, m.coordinate_frame, m.type_mask,
+                                  m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw, m.yaw_rate)
         elif typ in ("COMMAND_LONG", "COMMAND_INT"):
             if not self._for_me(link, m.target_system, m.target_component, True):
                 return
@@ -593,6 +584,36 @@ class SimBridge:
                 link.mav.param_value_send(r.name.encode(), r.wire_value, r.kind, r.count, r.index)
         else:
             link.counters["other_messages"] += 1
+
+    def _handle_setpoint(self, link: Link, target_system: int, target_component: int, frame: int, mask: int,
+                         x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED's fields (from pymavlink or the fast decoder)."""
+        if not self._for_me(link, target_system, target_component, False):
+            return
+        k = link.k
+        v = self.vehicles[k]
+        key = None
+        if frame == 1:
+            key = (mask, x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate)
+            if key == self._pushed_key[k] and v.mode == "OFFBOARD" and v.armed:
+                # the same setpoint again (MAVSDK re-sends every 50 ms): proof of life only,
+                # the delay line already holds it
+                link.counters["setpoints"] += 1
+                v.on_setpoint(self.t, v.last_setpoint, apply=False)
+                return
+        body = self.body_to_ned(k) if frame == 8 else None
+        sp = decode_setpoint(frame, mask, (x, y, z), (vx, vy, vz), (afx, afy, afz), yaw, yaw_rate, body)
+        if isinstance(sp, str):
+            link.counters["setpoints_ignored"] += 1
+            v.ignored_setpoints += 1
+            log.debug("vehicle %d: setpoint ignored: %s", k + 1, sp)
+            return
+        link.counters["setpoints"] += 1
+        self._handling_key = key
+        try:
+            v.on_setpoint(self.t, sp)
+        finally:
+            self._handling_key = None
 
     def _command(self, link: Link, m, p: list[float]) -> None:
         k = link.k

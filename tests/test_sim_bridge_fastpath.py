@@ -10,21 +10,29 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import asyncio
 import math
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mavlink2
 
-from sim_bridge.estimator import DelayLine, compose
+from offboard.formation_file import load_formation
+from sim_bridge import telemetry as tm
+from sim_bridge.estimator import DelayLine, compose, setpoint_of_row
 from sim_bridge.physics import Fleet, Setpoint, SetpointKind, VehicleLimits
 from sim_bridge.px4 import Setpoint as Px4Setpoint
-
+from sim_bridge.server import SimBridge
+from sim_bridge.wire import FrameEncoder, decode_set_position_target_local_ned
 
 # ---------------------------------------------------------------- reference delay line (pre-vectorisation)
 
 class ReferenceDelayLine:
-    """Delays setpoints of ``n`` vehicles: the horizontal part of a setpoint pushed at time t takes
+    """The DelayLine as it was before it was vectorised (commit 69fb486), kept as the reference.
+
+    Delays setpoints of ``n`` vehicles: the horizontal part of a setpoint pushed at time t takes
     effect at t + delay_s_xy, its vertical part at t + delay_s_z.
 
     ``push(t, k, sp)``: sp is any object with kind (SetpointKind or name), pos, vel, acc, yaw,
@@ -40,7 +48,6 @@ class ReferenceDelayLine:
 
     def __init__(self, n: int, delay_s_xy: float = 0.15, delay_s_z: float = 0.03, enabled: bool = True,
                  origin_ned: np.ndarray | None = None):
-        pass
         self.n = int(n)
         self.origin = None if origin_ned is None else np.array(origin_ned, dtype=float).reshape(self.n, 3)
         self.enabled = bool(enabled)
@@ -92,7 +99,7 @@ class ReferenceDelayLine:
 
 def random_setpoint(rng) -> Px4Setpoint:
     """A random setpoint as px4.decode_setpoint produces them (all three groups possible)."""
-    g = lambda p: np.round(rng.normal(size=3), 2) if rng.random() < p else None  # noqa: E731
+    g = lambda p: np.round(rng.normal(size=3), 2) if rng.random() < p else None
     while True:
         pos, vel, acc = g(0.4), g(0.6), g(0.3)
         if pos is not None or vel is not None or acc is not None:
@@ -168,7 +175,6 @@ def test_command_rows_sets_the_state_command_setpoint_sets():
         ks, kinds, rows = line.due_arrays(rnd)
         f1.command_rows(ks, kinds, rows)
         for k, kind, row in zip(ks.tolist(), kinds.tolist(), rows):
-            from sim_bridge.estimator import setpoint_of_row
             f2.command_setpoint(k, setpoint_of_row(kind, row))
         for name in ("kind", "task", "pos_sp", "vel_sp", "acc_sp", "yaw_sp", "yaw_rate_sp", "_vz_up"):
             np.testing.assert_array_equal(getattr(f1, name), getattr(f2, name), err_msg=name)
@@ -180,10 +186,6 @@ def test_command_rows_sets_the_state_command_setpoint_sets():
 
 # ---------------------------------------------------------------- telemetry encoder vs pymavlink
 
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
-
-from sim_bridge import telemetry as tm  # noqa: E402
-from sim_bridge.wire import FrameEncoder  # noqa: E402
 
 _NP_RANGES = {"u1": (0, 255), "i1": (-128, 127), "u2": (0, 65535), "i2": (-32768, 32767),
               "u4": (0, 2**32 - 1), "i4": (-2**31, 2**31 - 1), "u8": (0, 2**63 - 1), "i8": (-2**62, 2**62)}
@@ -200,7 +202,7 @@ def random_fields(cls, enc: FrameEncoder, rng, zero_tail: bool) -> dict:
         base, shape = (dt.base, dt.shape) if dt.shape else (dt, ())
         count = int(np.prod(shape)) if shape else 1
 
-        def one():
+        def one(name=name, base=base):
             if name in zeros or rng.random() < 0.15:
                 return 0.0 if base.kind == "f" else 0
             if base.kind == "f":
@@ -237,13 +239,36 @@ def test_frame_encoder_gives_pymavlinks_bytes(msg_id):
     assert all(parser.decode(bytearray(f)).get_msgId() == msg_id for f in got)
 
 
+def test_setpoint_fast_decoder_matches_pymavlink_and_rejects_what_is_not_a_good_frame():
+    rng = np.random.default_rng(1)
+    enc = mavlink2.MAVLink(None, srcSystem=245, srcComponent=190)
+    parser = mavlink2.MAVLink(None)
+    for i in range(300):
+        vals = [int(rng.integers(0, 2**32)), *(float(np.float32(v)) if rng.random() < 0.8 else 0.0
+                                               for v in rng.normal(size=11))]
+        mask = int(rng.integers(0, 65536)) if i % 5 else 0
+        frame = enc.set_position_target_local_ned_encode(vals[0], int(rng.integers(0, 256)), int(rng.integers(0, 256)),
+                                                         int(rng.integers(0, 256)) if i % 7 else 0, mask,
+                                                         *vals[1:]).pack(enc)
+        src_sys, src_comp, fields = decode_set_position_target_local_ned(frame)
+        m = parser.decode(bytearray(frame))
+        assert (src_sys, src_comp) == (m.get_srcSystem(), m.get_srcComponent()) == (245, 190)
+        ref = dict(zip(m.ordered_fieldnames, [getattr(m, f) for f in m.ordered_fieldnames]))
+        assert dict(zip(m.ordered_fieldnames, fields)) == ref
+    good = enc.set_position_target_local_ned_encode(0, 1, 1, 1, 3527, 0, 0, 0, 0.3, 0, -0.5, 0, 0, 0, 0, 0).pack(enc)
+    assert decode_set_position_target_local_ned(good) is not None
+    bad_crc = good[:-1] + bytes([good[-1] ^ 1])
+    truncated = good[:-3]
+    longer = good + b"\x00"
+    other = enc.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(enc)
+    v1 = bytes([0xFE]) + good[1:]
+    signed = bytes([good[0], good[1], 1]) + good[3:]
+    for data in (bad_crc, truncated, longer, other, v1, signed, b"", b"\xfd"):
+        assert decode_set_position_target_local_ned(data) is None
+
+
 # ---------------------------------------------------------------- the server's datagrams, fast vs reference
 
-import asyncio  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from offboard.formation_file import load_formation  # noqa: E402
-from sim_bridge.server import SimBridge  # noqa: E402
 
 CUBE = Path(__file__).resolve().parents[1] / "configs" / "formations" / "cube.yaml"
 
@@ -310,7 +335,7 @@ async def capture_run(port_plan, fast: bool) -> list:
 async def test_fast_telemetry_sends_the_reference_datagrams(port_plan):
     fast = await capture_run(port_plan, True)
     ref = await capture_run(port_plan, False)
-    by_port = lambda log: {p: [d for q, _, d in log if q == p] for p in {q for q, _, _ in log}}  # noqa: E731
+    by_port = lambda log: {p: [d for q, _, d in log if q == p] for p in {q for q, _, _ in log}}
     a, b = by_port(fast), by_port(ref)
     assert set(a) == set(b) and len(a) == 9
     for p in a:
@@ -322,3 +347,32 @@ async def test_fast_telemetry_sends_the_reference_datagrams(port_plan):
     types = {m.get_type() for m in msgs}
     assert {"HIL_STATE_QUATERNION", "LOCAL_POSITION_NED", "COMMAND_ACK", "HEARTBEAT"} <= types
     assert len(msgs) > 300 and all(m.get_type() != "BAD_DATA" for m in msgs)
+
+
+async def test_server_counts_setpoint_frames_on_the_fast_path_like_pymavlink(port_plan):
+    """Good, bad-CRC, wrong-target and MAVLink 1 setpoints to one vehicle: the counters say what
+    pymavlink's path says (bad CRC -> bad_frames, wrong target -> wrong_target, never a setpoint)."""
+    f = load_formation(CUBE)
+    loop = asyncio.get_running_loop()
+    tr, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol,
+                                                local_addr=("127.0.0.1", port_plan.client_offboard(0)))
+    enc = mavlink2.MAVLink(None, srcSystem=245, srcComponent=190)
+    enc1 = mavlink2.MAVLink(None, srcSystem=245, srcComponent=190)
+    enc1.WIRE_PROTOCOL_VERSION = "1.0"
+    sp = lambda target, vx: enc.set_position_target_local_ned_encode(
+        0, target, 1, 1, 3527, 0, 0, 0, vx, 0, 0, 0, 0, 0, 0, 0).pack(enc)
+    good = sp(1, 0.5)
+    bad_crc = good[:-1] + bytes([good[-1] ^ 0x55])
+    v1 = enc1.set_position_target_local_ned_encode(0, 1, 1, 1, 3527, 0, 0, 0, 0.7, 0, 0, 0, 0, 0, 0, 0).pack(
+        enc1, force_mavlink1=True)
+    async with SimBridge(f, None, port_plan, speed=1.0, camera=False) as sim:
+        c = sim.counters[0]
+        for data in (good, bad_crc, sp(2, 0.5), sp(1, 0.0), v1, good[:-4]):
+            tr.sendto(data, ("127.0.0.1", port_plan.vehicle_offboard(0)))
+        assert await sim.wait_for(lambda: c["datagrams"] >= 6, 5.0)
+        await asyncio.sleep(0.05)
+        assert c["setpoints"] == 3  # good, the all-zero one (truncated payload), MAVLink 1
+        assert c["bad_frames"] == 1 and c["wrong_target"] == 1 and c["truncated"] == 1
+        assert c["frames"] == 4 and c["handler_errors"] == 0
+        assert sim.vehicles[0].last_setpoint.vel[0] == pytest.approx(0.7)
+    tr.close()
