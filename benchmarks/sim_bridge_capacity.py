@@ -23,6 +23,7 @@ import argparse
 import asyncio
 import json
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -159,11 +160,13 @@ def trial(n: int, seconds: float, camera: bool, pin: bool) -> dict:
 
 # ------------------------------------------------------------------ lockstep: CPU per sim second
 
-async def lockstep(n: int, sim_seconds: float, camera: bool) -> dict:
+async def lockstep(n: int, sim_seconds: float, camera: bool, drain: bool = False) -> dict:
     """CPU time one process needs per sim second, independent of other load on the machine: the
     simulator's clock task is replaced by stepping it here, with real UDP in and out. Every 5th step
     (50 Hz of sim time) each vehicle gets one setpoint datagram; the loop then delivers them before
-    the next step. The cost of *generating* the setpoints is measured and subtracted."""
+    the next step. The cost of *generating* the setpoints is measured and subtracted. The telemetry
+    goes to bound sockets nobody reads (``drain``: this process's loop reads it, as before 2026-12-14,
+    which adds the clients' receive cost to the figure)."""
     from pymavlink.dialects.v20 import common as mavlink2
 
     from offboard.ports import udp_port_free
@@ -177,8 +180,14 @@ async def lockstep(n: int, sim_seconds: float, camera: bool) -> dict:
             break
     loop = asyncio.get_running_loop()
     sinks = []
-    for port in [pp.client_offboard(k) for k in range(n)] + [pp.gcs()]:  # telemetry lands here (unread)
-        tr, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, local_addr=("127.0.0.1", port))
+    for port in [pp.client_offboard(k) for k in range(n)] + [pp.gcs()]:  # telemetry lands here
+        if drain:  # read (and discard) by this process's event loop: the clients' cost counts too
+            tr, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, local_addr=("127.0.0.1", port))
+        else:  # never read: the kernel drops what overflows the small buffer; no client cost here
+            tr = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            tr.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            tr.bind(("127.0.0.1", port))
+            tr.setblocking(False)
         sinks.append(tr)
     enc = mavlink2.MAVLink(None, srcSystem=245, srcComponent=190)
     # two alternating setpoints per vehicle: every datagram is a new value (a controller's stream),
@@ -251,6 +260,8 @@ def main() -> int:
     ap.add_argument("--offset", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--warmup", type=float, default=3.0, help=argparse.SUPPRESS)
     ap.add_argument("--wall", action="store_true", help="wall-clock trials with a load process (idle machine only)")
+    ap.add_argument("--drain", action="store_true", help="lockstep: read the telemetry in this process "
+                    "(counts the clients' receive cost too; the method of the first measurements)")
     a = ap.parse_args()
     counts = [int(x) for x in a.counts.split(",")]
     if a.serve:
@@ -274,10 +285,11 @@ def main() -> int:
         return 0
     best = 0
     print(f"sim_bridge capacity (CPU per sim second, lockstep): 250 Hz physics, default telemetry on both links, "
-          f"50 Hz setpoints per vehicle over UDP, all in OFFBOARD, camera {'on' if a.camera else 'off'}")
+          f"50 Hz setpoints per vehicle over UDP, all in OFFBOARD, camera {'on' if a.camera else 'off'}, "
+          f"telemetry {'drained in-process' if a.drain else 'not read'}")
     print(f"{'N':>5} {'core/s':>7} {'offboard':>8} {'tx msg/s':>9} {'rx sp/s':>8}  fits one core (<= 0.9)")
     for n in counts:
-        r = asyncio.run(lockstep(n, a.seconds, a.camera))
+        r = asyncio.run(lockstep(n, a.seconds, a.camera, a.drain))
         ok = r["core_per_s"] <= 0.9 and r["offboard"] == n
         print(f"{n:>5} {r['core_per_s']:>7.3f} {r['offboard']:>8} {r['messages_per_s']:>9.0f} "
               f"{r['setpoints_per_s']:>8.0f}  {'yes' if ok else 'NO'}", flush=True)
