@@ -213,28 +213,49 @@ class Daemon:
                 return None
         return fn
 
-    async def _handshake(self) -> bool:
+    async def _until_link_down(self) -> None:
+        limit = self.cfg.timeouts.link_loss_s
+        while not (self.vehicle.state.heartbeat_age() > limit):
+            await asyncio.sleep(0.1)
+
+    async def _handshake(self) -> str:
+        """enter_offboard, raced against a link loss and the stop event; returns "ok",
+        "link_lost", "stop" or "failed" (timeouts.handshake_s, or refused after all retries)."""
         from .mavlink.handshake import HandshakeError, enter_offboard
 
         self.transition(Mode.HANDSHAKE, "streaming setpoints, requesting OFFBOARD, arming, climbing")
+        hs = asyncio.ensure_future(enter_offboard(
+            self.vehicle, self._hold_fn(), climb_to=self.cfg.start.altitude,
+            rate_hz=min(self.cfg.control.rate_hz, 20.0), log=self.log,
+            mode_timeout=self.cfg.timeouts.mode_confirm_s,
+            climb_speed=min(1.0, self.cfg.limits.max_vertical_speed)))
+        down = asyncio.ensure_future(self._until_link_down())
+        stop = asyncio.ensure_future(self.stop.wait())
         try:
-            async with asyncio.timeout(self.cfg.timeouts.handshake_s):
-                res = await self._wait(enter_offboard(
-                    self.vehicle, self._hold_fn(), climb_to=self.cfg.start.altitude,
-                    rate_hz=min(self.cfg.control.rate_hz, 20.0), log=self.log,
-                    mode_timeout=self.cfg.timeouts.mode_confirm_s,
-                    climb_speed=min(1.0, self.cfg.limits.max_vertical_speed)))
-        except (HandshakeError, TimeoutError) as exc:
-            self.outcome.exit_code, self.outcome.reason = EXIT_HANDSHAKE, f"handshake failed: {exc}"
-            self.log.error("vehicle %s: %s", self.id, self.outcome.reason)
-            return False
-        if res is None:
-            return False
-        p, _ = self._position()
-        if np.all(np.isfinite(p)):
-            self.hold_point = p.copy()  # hold here until the start / after a re-handshake
-        self.log.info("vehicle %s: in OFFBOARD, armed, at %s (%s)", self.id, np.round(p, 2).tolist(), res)
-        return True
+            done, _ = await asyncio.wait({hs, down, stop}, timeout=self.cfg.timeouts.handshake_s,
+                                         return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in (hs, down, stop):
+                t.cancel()
+            await asyncio.gather(hs, down, stop, return_exceptions=True)
+        if hs in done and hs.exception() is None:
+            p, _ = self._position()
+            if np.all(np.isfinite(p)):
+                self.hold_point = p.copy()  # hold here until the start / after a re-handshake
+            self.log.info("vehicle %s: in OFFBOARD, armed, at %s (%s)", self.id, np.round(p, 2).tolist(), hs.result())
+            return "ok"
+        if stop in done:
+            return "stop"
+        if down in done:
+            self.transition(Mode.LINK_LOST, f"no HEARTBEAT for {self.vehicle.state.heartbeat_age():.1f} s during "
+                                            f"the handshake (> {self.cfg.timeouts.link_loss_s:g} s)")
+            return "link_lost"
+        exc = hs.exception() if hs in done else TimeoutError(f"not done within {self.cfg.timeouts.handshake_s:g} s")
+        if not isinstance(exc, (HandshakeError, TimeoutError)):
+            raise exc
+        self.outcome.exit_code, self.outcome.reason = EXIT_HANDSHAKE, f"handshake failed: {exc}"
+        self.log.error("vehicle %s: %s", self.id, self.outcome.reason)
+        return "failed"
 
     async def _wait_link(self) -> bool:
         """Link lost: nothing is streamed; wait for the autopilot's HEARTBEAT to come back."""
@@ -260,7 +281,12 @@ class Daemon:
                 # 0.8 s < COM_OF_LOSS_T (1 s): a loop blocked this long stops the stream for good
                 # (PX4's failsafe decides) and the daemon re-enters OFFBOARD once it runs again
                 self.sender = SetpointSender(self.vehicle, stall_timeout=max(0.8, 6 * self.period))
-                if not await self._handshake():
+                hs = await self._handshake()
+                if hs == "link_lost":
+                    if not await self._wait_link():
+                        break
+                    continue
+                if hs != "ok":
                     break
                 if first and self.start_at is None:
                     self.start_at = time.time()  # no shared start: start when ready

@@ -214,13 +214,13 @@ async def test_failure_paths_bearing_loss_and_link_loss(port_plan, tmp_path):
             proxy.cut = True
             assert await sim.wait_for(lambda: sim.mode(k_link) != "OFFBOARD", 5.0)
             failsafe = sim.mode(k_link)
-            assert await sim.wait_for(lambda: d.sup.mode == Mode.LINK_LOST, 6.0), d.sup.mode
+            assert await sim.wait_for(lambda: d.sup.mode == Mode.LINK_LOST, 8.0), [(t.new.value, t.reason) for t in d.sup.transitions]
             sent = d.sender.counts["sent"]
             await asyncio.sleep(1.0)
             assert d.sender.counts["sent"] == sent  # nothing streamed while the link is down
             proxy.cut = False
             assert await sim.wait_for(lambda: d.sup.mode == Mode.FLYING and sim.mode(k_link) == "OFFBOARD", 40.0), \
-                (d.sup.mode, sim.mode(k_link))
+                (d.sup.mode, sim.mode(k_link), d.vehicle.last_error, [(t.new.value, t.reason) for t in d.sup.transitions][-4:])
             stop.set()
             results = await asyncio.gather(*tasks)
             final_modes = [sim.mode(k) for k in range(f.n)]
