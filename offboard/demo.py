@@ -686,7 +686,10 @@ def report(args, f_ned: Formation, res: RunResult, out: Path, edge_bound: float)
         print("offboard demo: interrupted; daemons and simulator stopped", file=sys.stderr)
         return 130
     if res.crashed:
-        print(f"offboard demo: FAILED: {', '.join(res.crashed)} did not finish cleanly", file=sys.stderr)
+        hint = ""
+        if any("Address already in use" in (d["stderr_tail"] or "") for d in res.daemons):
+            hint = " (a UDP port was taken by another program after the free-port check: run again)"
+        print(f"offboard demo: FAILED: {', '.join(res.crashed)} did not finish cleanly{hint}", file=sys.stderr)
         return 1
     if not flown:
         print("offboard demo: FAILED: the formation flight did not run to its end", file=sys.stderr)
