@@ -307,10 +307,17 @@ async def capture_run(port_plan, fast: bool) -> list:
 
         for i in range(1250):
             if i % 5 == 0:
+                before = sum(sim.counters[k]["setpoints"] for k in range(n - 1))
                 for k in range(n - 1):  # the last vehicle stays on the ground
                     sp = enc.set_position_target_local_ned_encode(0, k + 1, 1, 1, 3527, 0, 0, 0, 0.5 + 0.01 * (i % 3),
                                                                   0.0, -1.0 - 0.1 * k, 0, 0, 0, 0, 0.1 * k)
-                    await deliver(k, sp.pack(enc), "setpoints")
+                    sinks[k].sendto(sp.pack(enc), ("127.0.0.1", port_plan.vehicle_offboard(k)))
+                for _ in range(2000):  # all delivered before the next step: identical runs
+                    if sum(sim.counters[k]["setpoints"] for k in range(n - 1)) == before + n - 1:
+                        break
+                    await asyncio.sleep(0.0002)
+                else:
+                    raise AssertionError("setpoints not received")
             if i == 270:
                 for k in range(n - 1):
                     await deliver(k, enc.command_long_encode(k + 1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0).pack(enc), "commands")
