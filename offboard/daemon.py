@@ -258,16 +258,20 @@ class Daemon:
         return "failed"
 
     async def _wait_link(self) -> bool:
-        """Link lost: nothing is streamed; wait for the autopilot's HEARTBEAT to come back."""
+        """Link lost: nothing is streamed; wait for a *fresh* HEARTBEAT of the autopilot (one
+        received after the loss was declared, not the link task's view, which may lag a tick)."""
         self.sender.stop()
+        lost_at = time.time()
         while not self.stop.is_set():
-            if await self._wait(self.link_up.wait(), timeout=1.0) is not None or self.link_up.is_set():
+            st = self.vehicle.state
+            if st.heartbeat_time > lost_at:
                 self.log.warning("vehicle %s: HEARTBEAT back (mode %s, armed %s): re-handshake", self.id,
-                                 self.vehicle.state.mode, self.vehicle.state.armed)
+                                 st.mode, st.armed)
                 p, _ = self._position()
                 if np.all(np.isfinite(p)):
                     self.hold_point = p.copy()  # the re-handshake holds where the vehicle is now
                 return True
+            await self._wait(asyncio.sleep(0.1))
         return False
 
     async def _main(self) -> None:
@@ -512,7 +516,7 @@ class Daemon:
             self.transition(Mode.STOPPED, "not armed: nothing to do" if v is None or not v.state.armed
                             else "vehicle under external control: no action")
             return
-        if not self.link_up.is_set():
+        if not v.state.heartbeat_age() <= self.cfg.timeouts.link_loss_s:
             self.transition(Mode.STOPPED, "link lost: the vehicle's own failsafe decides")
             return
         action = self.cfg.on_stop

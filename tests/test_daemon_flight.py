@@ -13,7 +13,7 @@ on average and up to ~1.2 m, mostly in height (PX4 facts; the simulator's estima
 reproduces it). Against 4-5 m edges that leaves ~0.06-0.12 rad of unsatisfiable bearing per edge:
 cube (11 edges, 4 m) < 1.0, pentagon scaled to 5 m sides (10 edges, one of them between the
 leaders) < 1.5, and both at least 3x below the error when the swarm was airborne. Measured:
-cube 0.63-0.69, pentagon 0.7-1.1 (CI machine under load).
+cube 0.63-0.93, pentagon 0.8-1.1 (CI machine under load; median of the last 8 s of flight).
 """
 
 from __future__ import annotations
@@ -79,21 +79,27 @@ def airborne_in_offboard(sim) -> np.ndarray:
 async def fly_swarm(sim, paths, port_plan, duration: float, start_at: float | None = None):
     """One `offboard run` subprocess per vehicle (--port-offset, --duration, optionally
     --start-at). Returns (summaries, truth error when all were airborne in OFFBOARD (None if
-    never), truth error at the end, simulator modes at the end)."""
+    never), median truth error over the last 8 s of flight, simulator modes at the end)."""
     extra = ["--start-at", f"{start_at:.3f}"] if start_at is not None else []
     procs = [_run(p, "--port-offset", str(port_plan.offset), "--duration", str(duration), *extra) for p in paths]
     e_ready = None
     done = np.zeros(sim.n, bool)  # each vehicle's handshake seen complete (OFFBOARD, armed, climbed)
     t0 = time.time()
+    samples = []  # (time, truth bearing error) while every daemon is still flying
     try:
         while any(p.poll() is None for p in procs):
             await asyncio.sleep(0.2)
             done |= airborne_in_offboard(sim)
             if e_ready is None and done.all():  # the error when the last one got there
                 e_ready = truth_error(sim, sim.formation)
+            if all(p.poll() is None for p in procs):
+                samples.append((time.time(), truth_error(sim, sim.formation)))
             if time.time() > t0 + duration + 90:
                 raise AssertionError("daemons did not finish")
-        e_end = truth_error(sim, sim.formation)
+        # the flight's end: the median over the last 8 s before the first daemon stopped
+        # (robust to the estimate error's slow wander and to one noisy instant)
+        last = [e for t, e in samples if t >= samples[-1][0] - 8.0]
+        e_end = float(np.median(last))
         modes = [sim.mode(k) for k in range(sim.n)]
     finally:
         for p in procs:
@@ -126,8 +132,8 @@ async def test_pentagon_handshake_and_formation(port_plan, tmp_path):
 
     async with SimBridge(f, world, port_plan, physics_hz=PHYSICS_HZ) as sim:
         # no shared start: each daemon starts when it is ready (leaders hold: static reference)
-        summaries, e_ready, e_end, modes = await fly_swarm(sim, paths, port_plan, 28.0)
-    print(f"pentagon: truth bearing error {e_ready} when all were airborne -> {e_end:.3f} after 28 s; "
+        summaries, e_ready, e_end, modes = await fly_swarm(sim, paths, port_plan, 24.0)
+    print(f"pentagon: truth bearing error {e_ready} when all were airborne -> {e_end:.3f} after 24 s (median of the last 8 s); "
           f"own-edge errors {[s['bearing_error'] for s in summaries]}")
     assert e_ready is not None and e_ready > 1.0  # handshake: all OFFBOARD, armed, above 4 m at once
     assert e_end < e_ready / 3
@@ -252,8 +258,8 @@ async def test_cube_one_subprocess_per_vehicle(port_plan, tmp_path):
                                 extra=TEST_EXTRA, rate_hz=TEST_RATE_HZ)
     async with SimBridge(f, world, port_plan, physics_hz=PHYSICS_HZ) as sim:
         # a shared start (as for a real swarm), late enough for eight handshakes on a busy machine
-        summaries, e0, e_end, modes = await fly_swarm(sim, paths, port_plan, 35.0, start_at=time.time() + 30.0)
-    print(f"cube: truth bearing error {e0} when all were airborne -> {e_end:.3f} after 35 s; summaries: {summaries}")
+        summaries, e0, e_end, modes = await fly_swarm(sim, paths, port_plan, 30.0, start_at=time.time() + 30.0)
+    print(f"cube: truth bearing error {e0} when all were airborne -> {e_end:.3f} after 30 s (median of the last 8 s); summaries: {summaries}")
     assert [s["vehicle"] for s in summaries] == list(f.ids)
     assert e0 is not None and e0 > 1.0 and e_end < CUBE_BOUND and e_end < e0 / 3
     assert modes == ["HOLD"] * f.n
