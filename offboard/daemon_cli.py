@@ -54,6 +54,11 @@ def run(args) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    summary = asyncio.run(_serve(cfg, args))
+    try:
+        summary = asyncio.run(_serve(cfg, args))
+    except OSError as exc:  # e.g. the link's or the camera's UDP port is taken
+        print(f"error: vehicle {cfg.vehicle.id}: cannot open {cfg.vehicle.url} or bearing port "
+              f"{cfg.bearings.port}: {exc}", file=sys.stderr)
+        return 1
     print(summary_line(summary), flush=True)
     return int(summary["exit_code"])

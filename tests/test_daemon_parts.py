@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -109,3 +110,25 @@ async def test_sitl_camera_source_is_built_from_the_config(tmp_path):
         assert src.gcs_port == port
     finally:
         await src.close()
+
+
+def test_offboard_run_reports_a_taken_port(tmp_path, capsys):
+    import socket
+
+    import yaml
+
+    from offboard.config import swarm_documents
+    from offboard.daemon_cli import add_arguments, run
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        doc = swarm_documents("configs/drones/px4-sitl/square.yaml", log_dir=str(tmp_path))[0]
+        doc["formation"] = str(Path("configs/drones/px4-sitl/square.yaml").resolve())
+        doc["vehicle"]["url"] = f"udpin://127.0.0.1:{port}"
+        cfg = tmp_path / "d1.yaml"
+        cfg.write_text(yaml.safe_dump(doc))
+        p = argparse.ArgumentParser()
+        add_arguments(p)
+        assert run(p.parse_args([str(cfg)])) == 1
+    assert f"vehicle 1: cannot open udpin://127.0.0.1:{port}" in capsys.readouterr().err
