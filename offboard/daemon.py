@@ -439,8 +439,9 @@ class Daemon:
                 start = cfg.reference_config.start_position
                 p_start = np.asarray(start, float) if start is not None else (
                     self.hold_point if self.hold_point is not None else p)
-                self.tracker = LeaderTracker(cfg.reference, p_start - cfg.reference.displacement(max(tm, 0.0)),
-                                             cfg.control.leader_kp)
+                # p_ref(t) = p_start + integral of v0 from the *shared* start: a leader that joins
+                # late catches up (saturated), so the leaders stay where the formation needs them
+                self.tracker = LeaderTracker(cfg.reference, np.asarray(p_start, float), cfg.control.leader_kp)
             sp = Setpoint.vel(self.tracker.velocity_setpoint(tm, p))
         else:
             u = np.asarray(self.ctrl.step(dt, g, valid, v[None], v0[None], v0_dot[None]))[0]

@@ -20,7 +20,8 @@ from .flightlog import LogData, read_log
 
 
 def add_arguments(p) -> None:
-    p.add_argument("logs", nargs="+", metavar="LOG", help="flight log CSV file(s) written by `offboard run`")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="flight log CSV file(s) written by `offboard run`, "
+                                                          "or directories of them")
     p.add_argument("--out", default=".", metavar="DIR", help="output directory for the PNG files (default .)")
     p.add_argument("--prefix", default=None, help="file name prefix (default: the vehicle or 'swarm')")
 
@@ -80,7 +81,12 @@ def plot_logs(paths, out_dir=".", prefix=None) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    logs = [read_log(p) for p in paths]
+    files = []
+    for p in map(Path, paths):  # a directory stands for the flight logs in it
+        files += sorted(p.glob("*.csv")) if p.is_dir() else [p]
+    if not files:
+        raise ValueError(f"no flight logs in {', '.join(map(str, paths))}")
+    logs = [read_log(p) for p in files]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     name = prefix or (f"vehicle{logs[0].vehicle}" if len(logs) == 1 else "swarm")

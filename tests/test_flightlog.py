@@ -101,6 +101,7 @@ def test_plot_writes_three_pngs(tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
     one = plot_logs(paths[2:3], tmp_path / "fig1")
     assert one[0].name == "vehicle3-trajectory.png"
+    assert plot_logs([tmp_path], tmp_path / "fig2")[0].name == "swarm-trajectory.png"  # a directory of logs
 
 
 def test_plot_cli_errors_are_one_line(tmp_path, capsys):
