@@ -81,29 +81,22 @@ def quat_yaw(yaw):
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
-def test_attitude_history_interpolates_and_bounds():
-    h = px4.AttitudeHistory(capacity=8)
-    for i in range(12):  # wraps the ring
-        h.add(100.0 + 0.1 * i, quat_yaw(0.1 * i))
-    q = h.at(100.85)
-    assert q is not None
-    yaw = 2 * math.atan2(q[3], q[0])
-    assert yaw == pytest.approx(0.85, abs=1e-3)
-    assert np.allclose(h.at(100.4), quat_yaw(0.4))  # oldest kept sample (0..3 were overwritten)
-    assert h.at(100.0) is None  # overwritten long ago and > max_gap before the oldest
-    assert h.at(102.0) is None  # too far in the future
-    assert np.allclose(h.at(101.15), quat_yaw(1.1))  # just after the newest: the newest
-
-
-def test_attitude_history_takes_the_short_arc():
-    h = px4.AttitudeHistory()
-    q0 = quat_yaw(3.1)
-    q1 = quat_yaw(-3.1)  # 0.08 rad from q0 but dot(q0, q1) < 0: naive lerp would pass through yaw 0
-    h.add(0.0, q0)
-    h.add(0.1, q1)
-    q = h.at(0.05)
-    yaw = 2 * math.atan2(q[3], q[0])
-    assert abs(abs(yaw) - math.pi) < 0.01
+def test_vehicle_state_keeps_an_attitude_history_for_exposure_lookups():
+    """ATTITUDE_QUATERNION samples land in the (shared, offboard.bearings.attitude) history."""
+    st = px4.VehicleState(sysid=1)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    for i in range(12):
+        q = quat_yaw(0.1 * i)
+        msg = mav.attitude_quaternion_encode(0, *q, 0, 0, 0)
+        msg._rx_time = 100.0 + 0.1 * i
+        st.update(msg)
+    q = st.attitude_history.at(100.85)
+    assert q is not None and 2 * math.atan2(q[3], q[0]) == pytest.approx(0.85, abs=1e-3)
+    assert st.attitude_history.at(102.0) is None  # beyond the newest by more than the tolerance
+    msg = mav.attitude_encode(0, 0.0, 0.0, 0.5, 0, 0, 0)  # ignored while quaternions are fresh
+    msg._rx_time = 101.2
+    st.update(msg)
+    assert 2 * math.atan2(st.attitude[3], st.attitude[0]) == pytest.approx(1.1, abs=1e-9)
 
 
 # ----- command_long against a real pymavlink peer over UDP -----

@@ -23,6 +23,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from .link import MavlinkLink, rx_time, send_heartbeats  # noqa: E402
+from ..bearings.attitude import AttitudeHistory, from_euler  # noqa: E402  (one attitude history for the package)
 
 log = logging.getLogger(__name__)
 
@@ -102,58 +103,6 @@ def decode_param(value: float, param_type: int) -> float | int:
 
 
 # ----- attitude history -----
-class AttitudeHistory:
-    """Ring buffer of attitude quaternions (w, x, y, z) keyed by UNIX receive time, for
-    looking up the attitude at a camera exposure time. ``at`` interpolates (normalised lerp
-    along the shorter arc, exact enough between samples 20-50 ms apart)."""
-
-    def __init__(self, capacity: int = 512) -> None:
-        self.t = np.full(capacity, np.nan)
-        self.q = np.zeros((capacity, 4))
-        self.n = 0  # samples written so far
-        self.capacity = capacity
-
-    def add(self, t: float, q) -> None:
-        i = self.n % self.capacity
-        self.t[i], self.q[i] = t, q
-        self.n += 1
-
-    def _ordered(self) -> tuple[np.ndarray, np.ndarray]:
-        if self.n <= self.capacity:
-            return self.t[: self.n], self.q[: self.n]
-        i = self.n % self.capacity
-        return np.roll(self.t, -i), np.roll(self.q, -i, axis=0)
-
-    def at(self, t: float, max_gap: float = 0.25) -> np.ndarray | None:
-        """Quaternion at UNIX time ``t``; None if ``t`` is more than ``max_gap`` s outside the
-        buffered span or between two samples further apart than ``2 * max_gap``."""
-        ts, qs = self._ordered()
-        if len(ts) == 0 or t < ts[0] - max_gap or t > ts[-1] + max_gap:
-            return None
-        j = int(np.searchsorted(ts, t))
-        if j == 0:
-            return qs[0].copy()
-        if j >= len(ts):
-            return qs[-1].copy()
-        t0, t1 = ts[j - 1], ts[j]
-        if t1 - t0 > 2 * max_gap:
-            return None
-        q0, q1 = qs[j - 1], qs[j]
-        if np.dot(q0, q1) < 0:
-            q1 = -q1
-        s = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
-        q = (1 - s) * q0 + s * q1
-        return q / np.linalg.norm(q)
-
-
-def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
-
-
 @dataclass
 class VehicleState:
     """What the vehicle last told us. Times are UNIX receive times (``time.time()``)."""
@@ -171,7 +120,7 @@ class VehicleState:
     position_time: float = float("nan")
     attitude: np.ndarray = field(default_factory=lambda: np.array([np.nan] * 4))  # w, x, y, z
     attitude_time: float = float("nan")
-    attitude_history: AttitudeHistory = field(default_factory=AttitudeHistory)
+    attitude_history: AttitudeHistory = field(default_factory=lambda: AttitudeHistory(maxlen=512, tolerance_s=0.25))
     global_position: tuple | None = None  # (lat deg, lon deg, alt m AMSL, relative alt m)
     global_velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # NED m/s
     global_time: float = float("nan")
@@ -212,7 +161,7 @@ class VehicleState:
             self.attitude_history.add(t, self.attitude)
         elif name == "ATTITUDE" and not t - self._quaternion_time < 0.5:
             # only when no ATTITUDE_QUATERNION is coming (PX4 sends both)
-            self.attitude = euler_to_quaternion(msg.roll, msg.pitch, msg.yaw)
+            self.attitude = from_euler(msg.roll, msg.pitch, msg.yaw)
             self.attitude_time = t
             self.attitude_history.add(t, self.attitude)
         elif name == "GLOBAL_POSITION_INT":
