@@ -16,8 +16,11 @@ The leader flies p_ref(t) = p_start + displacement(t) with displacement = integr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+
+from .sim.motion import LeaderVelocity  # the one implementation of v0(t) and its integral
 
 PROFILES = ("static", "constant", "sinusoid")
 
@@ -45,22 +48,20 @@ class Reference:
     def omega(self) -> float:
         return 2.0 * np.pi / self.period_s
 
+    @cached_property
+    def motion(self) -> LeaderVelocity:
+        return LeaderVelocity(tuple(self._c()), tuple(self._a()), self.period_s)
+
     def v0(self, t: float) -> np.ndarray:
         """Reference velocity (3,) at mission time t (zero before the start)."""
-        if t < 0:
-            return np.zeros(3)
-        return self._c() + self._a() * np.sin(self.omega * t)
+        return np.zeros(3) if t < 0 else self.motion.v0(t)
 
     def v0_dot(self, t: float) -> np.ndarray:
-        if t < 0:
-            return np.zeros(3)
-        return self._a() * self.omega * np.cos(self.omega * t)
+        return np.zeros(3) if t < 0 else self.motion.v0_dot(t)
 
     def displacement(self, t: float) -> np.ndarray:
         """integral_0^t v0 (3,), zero for t <= 0."""
-        if t <= 0:
-            return np.zeros(3)
-        return self._c() * t + self._a() / self.omega * (1.0 - np.cos(self.omega * t))
+        return np.zeros(3) if t <= 0 else self.motion.displacement(t)
 
     def max_speed(self) -> float:
         """An upper bound on |v0(t)| (for checking against the speed limit)."""
