@@ -22,7 +22,8 @@ def simulate(F, law, gains, p0, T, dt, v0=None, disturbance=None, blowup=1e6, re
     """Leaders fly at constant v0; followers obey v' = u (+ disturbance(t)), u held over each
     step (ZOH), integrated with RK4. ``p0`` (..., n, d): leading axes are independent runs (the
     controller is batched over them). Returns dict(error = worst total bearing error at T,
-    umax, blew_up, t_end, p); ``record(k, ctl)`` is called after every controller step."""
+    umax, blew_up, t_end, p); ``record(k, ctl, v_f)`` is called after every controller step with
+    the followers' velocities the step was given."""
     E = EdgeSet.for_agents(F)
     fi, d = F.follower_idx, F.dim
     v0 = np.zeros(d) if v0 is None else np.asarray(v0, float)
@@ -37,7 +38,7 @@ def simulate(F, law, gains, p0, T, dt, v0=None, disturbance=None, blowup=1e6, re
         g, valid = E.measured_from_positions(p)
         u = ctl.step(dt, g, valid, v[..., fi, :], v0, np.zeros(d))
         if record is not None:
-            record(k, ctl)
+            record(k, ctl, v[..., fi, :])
         umax = max(umax, float(np.max(np.abs(u))))
         if not np.all(np.isfinite(u)) or umax > blowup:
             return dict(error=np.inf, umax=umax, blew_up=True, t_end=t, p=p)
@@ -117,9 +118,10 @@ def test_protected_equals_literal_while_no_limit_is_active():
     limits = dict(max_speed=100.0, max_accel=1000.0, observer_arg_limit=3.0)
     trace = {"lit": [], "prot": []}
     for key, gains in (("lit", {}), ("prot", limits)):
-        def rec(k, ctl, key=key):
+        def rec(k, ctl, v_f, key=key):
             assert not np.any(ctl.saturated) and not np.any(ctl.alpha_saturated)
-            a = max(np.max(np.abs(2.0 * (ctl.observer.v_hat - ctl.v_hat))), np.max(np.abs(2.0 * ctl.observer.E_hat / 100)))
+            # the observer's sinh arguments at this step: m2 (vhat - v) and m4 Ehat / r
+            a = max(np.max(np.abs(2.0 * (ctl.v_hat - v_f))), np.max(np.abs(2.0 * ctl.E_hat / 100)))
             assert a < 2.5  # the argument limit (3 - margin 0.5) is never approached
             trace[key].append(np.concatenate([ctl.u.ravel(), ctl.E_hat.ravel(), ctl.alpha.ravel()]))
         simulate(F, "ndo_backstepping", gains, p0, T=1.0, dt=2e-3, record=rec)
