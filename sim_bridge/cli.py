@@ -13,7 +13,9 @@ log = logging.getLogger("sim_bridge.cli")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--formation", required=True, help="formation YAML (e.g. configs/formations/cube.yaml)")
-    p.add_argument("--scenario", help="scenario YAML: spawn, homes, estimate/delay/camera parameters")
+    p.add_argument("--scenario", help="world YAML (configs/worlds/: spawn, homes, estimate/delay/camera, wind, "
+                        "plants) or a paper scenario file (configs/scenarios/: airborne at its start "
+                        "positions, its plant on the followers)")
     p.add_argument("--speed", type=float, default=1.0, help="sim time per wall time (default 1.0 = real time)")
     p.add_argument("--port-offset", type=int, default=0, help="added to every PX4 SITL port (default 0)")
     p.add_argument("--no-estimate-error", action="store_true", help="telemetry reports the truth")
@@ -40,11 +42,11 @@ async def _main(args) -> int:
     from offboard.formation_file import load_formation
     from offboard.ports import PortPlan
     from sim_bridge.server import SimBridge
-    from sim_bridge.world import WorldConfig
+    from sim_bridge.world import WorldConfig, load_world
 
     formation = load_formation(args.formation)
     if args.scenario:
-        world = WorldConfig.from_yaml(args.scenario, formation)
+        world = load_world(args.scenario, formation)
     else:
         world = WorldConfig.default(formation, formation.n)
     sim = SimBridge(formation, world, PortPlan(args.port_offset), speed=args.speed,

@@ -30,6 +30,11 @@ wind: {velocity_ned: [0, 0, 0], gust_sigma: 0.0, gust_tau_s: 2.0}
 plant: {model: paper, f: paper, b: cos_plus_identity}  # followers (offboard.sim.plants.build_plant)
 plants: {3: {model: double_integrator}, 4: none}      # per-vehicle override (any agent)
 ```
+
+``load_world(path, formation)`` also takes an offline paper scenario file (configs/scenarios/,
+recognised by its ``leaders``/``followers``/``laws`` keys): airborne at its start positions (ENU
+formations converted to NED), its ``plant`` on the followers (``WorldConfig.from_scenario``).
+Examples: configs/worlds/.
 """
 
 from __future__ import annotations
@@ -278,9 +283,12 @@ class WorldConfig:
                    source=formation.source, **overrides)
 
     @classmethod
-    def from_scenario(cls, scenario, *, altitude_m: float = 5.0, **overrides) -> "WorldConfig":
+    def from_scenario(cls, scenario, *, min_altitude_m: float = 2.0, **overrides) -> "WorldConfig":
         """Airborne at an offline scenario's start positions (offboard.sim.scenario.Scenario),
-        lifted so the lowest vehicle is ``altitude_m`` up; its plant acts on the followers."""
+        converted to NED when the scenario's formation is ENU (a 2D scenario flies in a horizontal
+        plane). The positions are kept as they are; only if the lowest vehicle would fly below
+        ``min_altitude_m`` is the whole set lifted (by the shortfall, the geometry is kept). A batched
+        scenario (random starts per run) spawns its first run. Its plant acts on the followers."""
         f = scenario.formation
         p0 = np.asarray(scenario.positions0, dtype=float)
         p0 = p0[0] if p0.ndim == 3 else p0
@@ -288,7 +296,8 @@ class WorldConfig:
             p0 = np.column_stack([p0, np.zeros(len(p0))])
         if f.frame == "enu":
             p0 = p0[:, [1, 0, 2]] * np.array([1.0, 1.0, -1.0])
-        spawn = airborne_layout(p0, altitude_m)
+        lowest = float(-p0[:, 2].max())  # height of the lowest vehicle
+        spawn = p0 - np.array([0.0, 0.0, max(0.0, min_altitude_m - lowest)])
         specs = [None] * f.n
         for k in f.follower_idx:
             specs[int(k)] = scenario.plant_spec
@@ -301,6 +310,35 @@ class WorldConfig:
 
 
 # ---------------------------------------------------------------------- YAML loading
+
+SCENARIO_MARKERS = ("leaders", "followers", "laws")  # keys only an offline paper scenario file has
+
+
+def is_paper_scenario(path: str | Path) -> bool:
+    """True if ``path`` is an offline scenario file (configs/scenarios/, offboard.sim.scenario)
+    rather than a simulator world file: it has one of SCENARIO_MARKERS at its top level."""
+    data = LocatedYaml(path).data
+    return isinstance(data, dict) and any(k in data for k in SCENARIO_MARKERS)
+
+
+def load_world(path: str | Path, formation: Formation) -> WorldConfig:
+    """A world from either file kind: a world YAML (this module's format) or a paper scenario file
+    (airborne at its start positions, its plant on the followers: ``WorldConfig.from_scenario``).
+    The scenario's formation must have the same agents as ``formation``; errors are ConfigError
+    naming ``file:line: field``."""
+    if not is_paper_scenario(path):
+        return WorldConfig.from_yaml(path, formation)
+    from offboard.sim.scenario import load_scenario
+    scenario = load_scenario(path)
+    if tuple(scenario.formation.ids) != tuple(formation.ids):
+        raise LocatedYaml(path).error(
+            "formation", f"agents {list(scenario.formation.ids)} differ from {formation.source}'s "
+                         f"{list(formation.ids)}")
+    try:
+        return WorldConfig.from_scenario(scenario)
+    except ValueError as exc:
+        raise LocatedYaml(path).error("followers.positions", str(exc).split(": ", 1)[-1]) from None
+
 
 TOP_KEYS = {"seed", "origin", "spawn", "limits", "estimate", "delay", "camera", "wind", "plant", "plants",
             "description", "name"}
