@@ -132,3 +132,33 @@ def test_a_crashing_daemon_fails_the_demo_with_its_stderr_tail(tmp_path, monkeyp
     exits = {d["name"]: d["exit"] for d in summary["daemons"]}
     assert exits["daemon3"] == "exit status 3"
     assert all(v == "killed by SIGTERM" for k, v in exits.items() if k != "daemon3")
+
+
+def _report(tmp_path, f, end, capsys):
+    import argparse
+
+    from offboard.demo import RunResult, report
+
+    target = formation_targets(f)
+    start = spawn_positions(f, target, seed=2)
+    tr = _trace(f, start, end, duration=10.0)
+    cpu = dict(wall_s=60.0, simulator_percent=20.0, per_daemon_percent=10.0, cores_used=1.0, cpu_count=2,
+               simulator_realtime_factor=1.0, simulator_max_lag_s=0.01, load_average_1min_at_end=1.0)
+    args = argparse.Namespace(duration=10.0, final_window=2.0, scenario="constant", law="ndo_backstepping",
+                              setpoint="velocity", noise_deg=0.5)
+    res = RunResult(tr, 60.0, cpu, [], [], False)
+    code = report(args, f, res, tmp_path, 0.05)
+    return code, capsys.readouterr()
+
+
+def test_demo_exit_status_is_nonzero_when_the_formation_did_not_converge(tmp_path, capsys):
+    f = _cube()
+    target = formation_targets(f)
+    code, out = _report(tmp_path, f, target, capsys)
+    assert code == 0 and "CONVERGED" in out.out
+    stray = target.copy()
+    stray[f.index(8)] += (1.0, 0.0, 0.0)
+    code, out = _report(tmp_path, f, stray, capsys)
+    assert code == 1
+    assert "NOT CONVERGED: followers" in out.err and "8" in out.err.split("followers", 1)[1]
+    assert (tmp_path / "followers.md").exists() and (tmp_path / "summary.json").exists()

@@ -116,7 +116,7 @@ def sweep_figure(sweep: dict, path: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     n = len(next(iter(sweep["runs"].values())))
-    fig.suptitle(f"Sweep: {n} random formations/starts per law (double integrator, step disturbance at "
+    fig.suptitle(f"Sweep: {n} runs per law, random formations and perturbed paper formations (double integrator, step disturbance at "
                  f"{sweep['windows'][1][0]:g} s)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -46,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="all | case1 | case2 | case3 | sweep | a scenario name from configs/scenarios (default all)")
     p.add_argument("--out", default=str(DEFAULT_OUT), help=f"output directory (default {DEFAULT_OUT})")
     p.add_argument("--random", type=int, default=120, metavar="N",
-                   help="runs per law in the random sweep (0: no sweep; default 120; only with --case all|sweep)")
+                   help="random-formation runs per law in the sweep, plus perturbed paper-formation copies (0: no sweep; default 120; only with --case all|sweep)")
     p.add_argument("--seed", type=int, default=2023, help="seed of the random sweep (default 2023)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--write-golden", action="store_true", help="regenerate tests/golden/*.json and exit")
@@ -160,9 +160,10 @@ def write_golden(directory: Path = GOLDEN_DIR) -> list[Path]:
 def sweep_config(n_runs: int, seed: int):
     from .sweep import SweepConfig
 
+    # n_runs counts random formations only (2 dimensions x starts each); the perturbed copies of the
+    # paper's cube and pentagon come on top of them.
     per_dim = max(1, math.ceil(n_runs / 2 / SweepConfig.starts_per_formation))
-    copies = max(1, per_dim // 5)
-    return SweepConfig(seed=seed, formations_per_dim=max(1, per_dim - copies), paper_copies=copies)
+    return SweepConfig(seed=seed, formations_per_dim=per_dim, paper_copies=max(1, per_dim // 5))
 
 
 def run(args) -> int:
