@@ -1,5 +1,6 @@
 """Golden-file regression: small variants of the paper's scenarios (offboard/sim/reproduce.py
-GOLDEN: Case 3 cut to 3 s with the step disturbance at 1.5 s, both laws; Case 1 static cut to 2 s)
+GOLDEN: Case 3 cut to 3 s with the step disturbance at 1.5 s, both laws; Case 1 static cut to 2 s;
+Case 3 cut to 6 s with the step at 4.5 s, where the proposed law has converged (convergence times set))
 must reproduce tests/golden/*.json. Tolerances: relative 1e-6 on every number (plus 1e-9 absolute),
 one log sample (0.01 s) on convergence times; a null (never converged / non-finite) must stay null.
 

@@ -38,6 +38,9 @@ GOLDEN = {
     "case3_short": dict(scenario="case3_comparison", duration=3.0, windows=((0.0, 1.5), (1.5, 3.0)),
                         disturbance={"kind": "step", "t0": 1.5, "value": [1, 1]}),
     "case1_static_short": dict(scenario="case1_static", duration=2.0, windows=((0.0, 2.0),), disturbance=None),
+    # long enough for the proposed law to converge (non-null convergence times, converged regime)
+    "case3_converged": dict(scenario="case3_comparison", duration=6.0, windows=((0.0, 4.5), (4.5, 6.0)),
+                            disturbance={"kind": "step", "t0": 4.5, "value": [1, 1]}),
 }
 
 
