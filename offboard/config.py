@@ -46,6 +46,7 @@ class VehicleConfig:
     url: str
     companion_sysid: int | None = None  # None: same as the autopilot (a companion computer)
     companion_compid: int = 191
+    backend: str = "pymavlink"  # or "mavsdk": velocity setpoints through MAVSDK (docs/daemon.md)
 
     @property
     def source_system(self) -> int:
@@ -290,6 +291,10 @@ def build_config(doc: _Doc, base_dir: Path) -> DroneConfig:
     csec = _section(doc, "control")
     control = ControlConfig(**csec)
     _check_gains(doc, control.law, control.gains)
+    if vehicle.backend == "mavsdk" and control.setpoint != "velocity":
+        # MAVSDK's acceleration setpoint has no yaw/yaw rate and the backend streams velocity only
+        raise doc.error("control.setpoint", f"{control.setpoint} needs vehicle.backend pymavlink; the mavsdk "
+                                            f"backend sends velocity setpoints only")
     n_nb = len(formation.neighbours(vehicle.id))
     if role == "follower" and control.min_neighbours > n_nb:
         raise doc.error("control.min_neighbours", f"{control.min_neighbours} exceeds agent {vehicle.id}'s "

@@ -12,11 +12,16 @@ Tasks (children of one TaskGroup; a crash or a stop reaches all of them):
 listener keeps ``vehicle.state`` current without a task of its own.)
 
 Every setpoint goes through ``safety.Envelope.apply`` and then the fresh-only SetpointSender.
+
+``vehicle.backend: mavsdk`` swaps the vehicle for mavsdk_backend.MavsdkVehicle (same ``state``,
+``set_mode("HOLD")``, ``land``; its own ``enter_offboard``) and the sender for its MavsdkSender;
+the heartbeat and telemetry tasks become MAVSDK's telemetry subscriptions. The loop is shared.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import math
@@ -82,6 +87,7 @@ class Daemon:
         slot = {a: k for k, a in enumerate(self.neighbours)}
         self._edge_slot = np.array([slot[f.ids[j]] for j in self.edges.neighbour], dtype=int)
         self.attitude = AttitudeHistory(maxlen=512)
+        self.mavsdk = cfg.vehicle.backend == "mavsdk"
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         self.log_path = Path(log_path) if log_path else cfg.log_dir / f"vehicle{self.id}-{stamp}-{os.getpid()}.csv"
         self.flog: FlightLog | None = None
@@ -224,8 +230,9 @@ class Daemon:
         from .mavlink.handshake import HandshakeError, enter_offboard
 
         self.transition(Mode.HANDSHAKE, "streaming setpoints, requesting OFFBOARD, arming, climbing")
-        hs = asyncio.ensure_future(enter_offboard(
-            self.vehicle, self._hold_fn(), climb_to=self.cfg.start.altitude,
+        enter = self.vehicle.enter_offboard if self.mavsdk else functools.partial(enter_offboard, self.vehicle)
+        hs = asyncio.ensure_future(enter(
+            self._hold_fn(), climb_to=self.cfg.start.altitude,
             rate_hz=min(self.cfg.control.rate_hz, 20.0), log=self.log,
             mode_timeout=self.cfg.timeouts.mode_confirm_s,
             climb_speed=min(1.0, self.cfg.limits.max_vertical_speed)))
@@ -284,7 +291,9 @@ class Daemon:
             while not self.stop.is_set():
                 # 0.8 s < COM_OF_LOSS_T (1 s): a loop blocked this long stops the stream for good
                 # (PX4's failsafe decides) and the daemon re-enters OFFBOARD once it runs again
-                self.sender = SetpointSender(self.vehicle, stall_timeout=max(0.8, 6 * self.period))
+                stall = max(0.8, 6 * self.period)
+                self.sender = (self.vehicle.sender(stall) if self.mavsdk
+                               else SetpointSender(self.vehicle, stall_timeout=stall))
                 hs = await self._handshake()
                 if hs == "link_lost":
                     if not await self._wait_link():
@@ -533,7 +542,8 @@ class Daemon:
                 send_setpoint(v, to_mavlink(safe))
                 await asyncio.sleep(0.05)
 
-        streamer = asyncio.ensure_future(stream()) if v.state.mode == "OFFBOARD" else None
+        # MAVSDK: no raw stream; its set_mode("HOLD") sends zero velocity, which MAVSDK resends
+        streamer = asyncio.ensure_future(stream()) if v.state.mode == "OFFBOARD" and not self.mavsdk else None
         timeout = self.cfg.timeouts.mode_confirm_s
         ok = False
         try:
@@ -570,12 +580,29 @@ class Daemon:
 
     def header(self) -> dict:
         return {"vehicle": self.id, "sysid": self.cfg.vehicle.sysid, "role": self.cfg.role,
+                "backend": self.cfg.vehicle.backend,
                 "law": self.cfg.control.law, "setpoint": self.cfg.control.setpoint,
                 "rate_hz": self.cfg.control.rate_hz, "start_time": self.start_at, "config": self.cfg.summary(),
                 "formation": formation_header(self.cfg.formation), "gains": self.cfg.control.controller_gains(self.cfg.limits),
                 "edges": {"neighbours": [self.cfg.formation.ids[j] for j in self.edges.neighbour],
                           "g_star": self.edges.g_star.tolist()},
                 "versions": versions(), "pid": os.getpid()}
+
+    async def _connect_mavsdk(self):
+        """MAVSDK's connection and first autopilot (sysid checked), retried until the stop event."""
+        from .mavlink.mavsdk_backend import MavsdkBackendError, MavsdkVehicle
+
+        v = self.cfg.vehicle
+        self.transition(Mode.CONNECTING, f"MAVSDK: waiting for autopilot sysid {v.sysid} on {v.url}")
+        while not self.stop.is_set():
+            try:
+                got = await self._wait(MavsdkVehicle.connect(v.url, v.sysid, timeout=5.0, log=self.log))
+            except MavsdkBackendError as exc:
+                self.log.info("vehicle %s: %s; still waiting", self.id, exc)
+                continue
+            if got is not None:
+                return got
+        return None
 
     async def run(self) -> dict:
         """Fly until stopped; returns the summary (also for a failed handshake)."""
@@ -586,14 +613,25 @@ class Daemon:
         self.flog = FlightLog(self.log_path, self.header(), self.neighbours)
         source = self._make_source()
         try:
-            self.link = await MavlinkLink.open(cfg.vehicle.url, cfg.vehicle.source_system, cfg.vehicle.companion_compid)
-            self.vehicle = PX4Vehicle(self.link, cfg.vehicle.sysid)
+            if self.mavsdk:
+                self.vehicle = await self._connect_mavsdk()
+                if self.vehicle is None:  # stopped before MAVSDK found the autopilot
+                    self.transition(Mode.STOPPED, "stopped before MAVSDK found the autopilot")
+                    return self.summary()
+                self.attitude = self.vehicle.state.attitude_history  # fed by MAVSDK's quaternion
+            else:
+                self.link = await MavlinkLink.open(cfg.vehicle.url, cfg.vehicle.source_system,
+                                                   cfg.vehicle.companion_compid)
+                self.vehicle = PX4Vehicle(self.link, cfg.vehicle.sysid)
             await source.start()
             try:
                 async with asyncio.TaskGroup() as tg:
-                    tg.create_task(self.vehicle.heartbeat_task(), name=f"heartbeat-{self.id}")
+                    if self.mavsdk:  # MAVSDK sends our HEARTBEAT itself
+                        tg.create_task(self.vehicle.telemetry_task(), name=f"telemetry-{self.id}")
+                    else:
+                        tg.create_task(self.vehicle.heartbeat_task(), name=f"heartbeat-{self.id}")
+                        tg.create_task(self._telemetry_task(), name=f"telemetry-{self.id}")
                     tg.create_task(self._link_task(), name=f"link-{self.id}")
-                    tg.create_task(self._telemetry_task(), name=f"telemetry-{self.id}")
                     tg.create_task(self._bearing_task(source), name=f"bearings-{self.id}")
                     tg.create_task(self._logger_task(), name=f"logger-{self.id}")
                     tg.create_task(self._main(), name=f"main-{self.id}")
@@ -603,9 +641,13 @@ class Daemon:
             try:
                 await source.close()
             finally:
-                if self.link is not None:
-                    await self.link.close()
-                self.flog.close()
+                try:
+                    if self.link is not None:
+                        await self.link.close()
+                    if self.mavsdk and self.vehicle is not None:
+                        await self.vehicle.close()
+                finally:
+                    self.flog.close()
         return self.summary()
 
     def summary(self) -> dict:

@@ -10,6 +10,7 @@ vehicle:
   url: udpin://0.0.0.0:14540   # MAVLink: udpin://HOST:PORT, udpout://HOST:PORT, serial:///dev/ttyS1:921600
   companion_sysid: null        # our source system id (null: the autopilot's, as a companion computer)
   companion_compid: 191        # MAV_COMP_ID_ONBOARD_COMPUTER
+  backend: pymavlink           # pymavlink | mavsdk (MAVSDK 4: velocity setpoints only, no signing; docs/daemon.md)
 
 formation: ../formations/cube.yaml   # relative to this file; ENU or NED, 2D or 3D
 role: follower                 # optional: leader | follower; must agree with the formation's leaders

@@ -148,3 +148,306 @@ class MavsdkBackend:
                 log.exception("MAVSDK plugin destroy failed")
         await asyncio.sleep(0)
         self._mavsdk.destroy()
+
+
+# ----------------------------------------------------------------------------------------------
+# The daemon's seam: what offboard/daemon.py needs from PX4Vehicle + SetpointSender, over MAVSDK.
+
+_MODE_NAMES = {"RETURN_TO_LAUNCH": "RTL", "FOLLOW_ME": "FOLLOW", "READY": "HOLD"}
+
+
+def mavsdk_mode_name(flight_mode) -> str:
+    """MAVSDK FlightMode -> the PX4 mode name used by PX4Vehicle ("OFFBOARD", "HOLD", ...)."""
+    name = getattr(flight_mode, "name", str(flight_mode))
+    return _MODE_NAMES.get(name, name)
+
+
+class MavsdkVehicle:
+    """A PX4Vehicle look-alike for the daemon, driven by MAVSDK: ``state`` (a px4.VehicleState
+    fed by MAVSDK telemetry: mode, armed, position/velocity NED, attitude history; the time of
+    the last flight-mode update stands in for the HEARTBEAT time, MAVSDK reports one per
+    HEARTBEAT), ``wait_heartbeat``, ``enter_offboard`` (MAVSDK's own start, confirmed from its
+    flight-mode telemetry), ``set_mode("HOLD")``, ``land``, ``sender(stall_timeout)``."""
+
+    def __init__(self, backend: MavsdkBackend, log: logging.Logger | None = None) -> None:
+        from .px4 import VehicleState
+
+        self.backend = backend
+        self.target_system = backend.target_system
+        self.state = VehicleState(backend.target_system)
+        self.last_error = ""
+        self.log = log or globals()["log"]
+
+    @classmethod
+    async def connect(cls, url: str, target_system: int, timeout: float = 10.0,
+                      log: logging.Logger | None = None) -> MavsdkVehicle:
+        return cls(await MavsdkBackend.connect(url, target_system, timeout), log)
+
+    # ---------------------------------------------------------------- telemetry
+    async def telemetry_task(self) -> None:
+        """Runs until cancelled: MAVSDK subscriptions -> ``state`` (one child task each)."""
+        t = self.backend.telemetry
+        st = self.state
+
+        async def modes():
+            async for m in t.subscribe_flight_mode():
+                st.mode = mavsdk_mode_name(m)
+                st.heartbeat_time = time.time()
+                st.heartbeats += 1
+
+        async def armed():
+            async for a in t.subscribe_armed():
+                st.armed = bool(a)
+
+        async def posvel():
+            async for pv in t.subscribe_position_velocity_ned():
+                p, v = pv.position, pv.velocity
+                st.position = np.array([p.north_m, p.east_m, p.down_m])
+                st.velocity = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
+                st.position_time = time.time()
+
+        async def attitude():
+            async for q in t.subscribe_attitude_quaternion():
+                now = time.time()
+                att = np.array([q.w, q.x, q.y, q.z], float)
+                if np.all(np.isfinite(att)):
+                    st.attitude, st.attitude_time = att, now
+                    st.attitude_history.add(now, att)
+
+        async def texts():
+            async for s in t.subscribe_status_text():
+                st.statustext.append((time.time(), getattr(s.type, "name", s.type), s.text))
+                self.log.info("vehicle sysid %s: autopilot says: %s", self.target_system, s.text)
+
+        async with asyncio.TaskGroup() as tg:
+            for fn in (modes, armed, posvel, attitude, texts):
+                tg.create_task(fn(), name=f"mavsdk-{fn.__name__}-{self.target_system}")
+
+    async def wait_until(self, predicate, timeout: float, poll: float = 0.05) -> bool:
+        end = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > end:
+                return False
+            await asyncio.sleep(poll)
+        return True
+
+    async def wait_heartbeat(self, timeout: float = 5.0, fresh_s: float = 1.5):
+        """The first fresh flight-mode update (MAVSDK sends one per HEARTBEAT); TimeoutError."""
+        if not await self.wait_until(lambda: self.state.heartbeat_age() <= fresh_s, timeout):
+            raise TimeoutError(f"sysid {self.target_system}: no MAVSDK flight-mode update within {timeout:.1f} s")
+        return self.state.mode
+
+    # ---------------------------------------------------------------- commands
+    async def _try(self, what: str, coro) -> bool:
+        try:
+            await coro
+            return True
+        except Exception as e:  # MAVSDK's ActionError / OffboardError: refusal in words
+            self.last_error = f"sysid {self.target_system}: {what} refused: {getattr(e, 'result', e)}"
+            return False
+
+    async def enter_offboard(self, setpoint_fn, *, climb_to: float | None, rate_hz: float = 20.0,
+                             log: logging.Logger | None = None, mode_timeout: float = 3.0,
+                             climb_speed: float = 1.0, climb_tolerance: float = 0.3,
+                             climb_timeout: float = 30.0, retries: int = 3) -> dict:
+        """MAVSDK's OFFBOARD start (first setpoint, its own 20 Hz resend, offboard.start),
+        confirmed from the flight-mode telemetry; arm (confirmed from telemetry); climb to
+        ``climb_to`` with velocity setpoints. ``setpoint_fn()`` gives the hold setpoint (an
+        offboard.mavlink.setpoints.Setpoint, velocity) while waiting. HandshakeError after
+        ``retries``."""
+        from .handshake import HandshakeError
+
+        log = log or self.log
+        sysid, st, t0 = self.target_system, self.state, time.monotonic()
+        period = 1.0 / rate_hz
+
+        async def push_hold():
+            sp = setpoint_fn()
+            if sp is not None and sp.kind == "velocity":
+                await self.backend.send_velocity(sp.velocity)
+
+        for attempt in range(retries):
+            if attempt:
+                log.warning("sysid %s: MAVSDK offboard attempt %d/%d failed: %s", sysid, attempt, retries,
+                            self.last_error)
+                await asyncio.sleep(float(attempt))
+            self.last_error = ""
+            if st.mode != "OFFBOARD":
+                sp = setpoint_fn()
+                v = sp.velocity if sp is not None and sp.kind == "velocity" else (0.0, 0.0, 0.0)
+                try:
+                    await self.backend.start_offboard(v)
+                except MavsdkBackendError as e:
+                    self.last_error = str(e)
+                    continue
+                if not await self.wait_until(lambda: st.mode == "OFFBOARD", mode_timeout):
+                    self.last_error = (f"sysid {sysid}: MAVSDK started offboard but telemetry says "
+                                       f"{st.mode} after {mode_timeout:g} s")
+                    continue
+                log.info("sysid %s: OFFBOARD confirmed from MAVSDK flight-mode telemetry", sysid)
+            if not st.armed:
+                if not await self._try("arm", self.backend.arm()) or \
+                        not await self.wait_until(lambda: st.armed, 2.0):
+                    self.last_error = self.last_error or f"sysid {sysid}: arm not confirmed by telemetry"
+                    continue
+                log.info("sysid %s: armed (MAVSDK telemetry)", sysid)
+            if climb_to is not None and not st.altitude >= climb_to - climb_tolerance:
+                end = time.monotonic() + climb_timeout
+                while not st.altitude >= climb_to - climb_tolerance and time.monotonic() < end \
+                        and st.mode == "OFFBOARD":
+                    gap = climb_to - st.altitude if math.isfinite(st.altitude) else climb_to
+                    await self.backend.send_velocity((0.0, 0.0, -min(climb_speed, max(0.3, gap))))
+                    await asyncio.sleep(period)
+                await push_hold()
+                if not st.altitude >= climb_to - climb_tolerance:
+                    self.last_error = f"sysid {sysid}: climb to {climb_to:g} m not reached (at {st.altitude:.2f} m)"
+                    continue
+            if st.mode == "OFFBOARD" and st.armed:
+                return {"attempts": attempt + 1, "seconds": time.monotonic() - t0, "backend": "mavsdk"}
+            self.last_error = f"sysid {sysid}: lost OFFBOARD/arming (mode {st.mode}, armed {st.armed})"
+        raise HandshakeError(f"sysid {sysid}: OFFBOARD (MAVSDK) not entered after {retries} attempts: "
+                             f"{self.last_error}")
+
+    async def set_mode(self, name: str, confirm_timeout: float = 3.0) -> bool:
+        """Only HOLD: zero velocity, then MAVSDK's offboard stop (which commands HOLD and ends
+        its resend) or action.hold; confirmed from the flight-mode telemetry."""
+        if name != "HOLD":
+            raise ValueError(f"MAVSDK backend: set_mode supports HOLD only, not {name}")
+        b = self.backend
+        try:
+            await b.send_velocity((0.0, 0.0, 0.0))
+        except Exception:
+            pass
+        if self.state.mode == "OFFBOARD":
+            ok = await self._try("offboard stop (HOLD)", b.stop_offboard())
+        else:
+            ok = await self._try("HOLD", b.action.hold())
+        if ok and await self.wait_until(lambda: self.state.mode == "HOLD", confirm_timeout):
+            return True
+        self.last_error = self.last_error or f"sysid {self.target_system}: HOLD not confirmed (mode {self.state.mode})"
+        return False
+
+    async def land(self, confirm_timeout: float = 3.0) -> bool:
+        if await self._try("LAND", self.backend.land()) and \
+                await self.wait_until(lambda: self.state.mode == "LAND", confirm_timeout):
+            try:  # MAVSDK would otherwise keep resending the last setpoint in the background
+                await self.backend.offboard.stop()
+            except Exception:
+                pass
+            return True
+        self.last_error = self.last_error or f"sysid {self.target_system}: LAND not confirmed (mode {self.state.mode})"
+        return False
+
+    def sender(self, stall_timeout: float) -> MavsdkSender:
+        return MavsdkSender(self, stall_timeout)
+
+    async def close(self) -> None:
+        await self.backend.close()
+
+
+class MavsdkSender:
+    """SetpointSender's interface (``send(sp, now)``, ``watch()``, ``stop()``, ``reset()``) over
+    MAVSDK, velocity setpoints only. ``send`` is synchronous: it leaves the newest velocity in a
+    slot that ``watch()`` hands to MAVSDK (one writer, newest wins).
+
+    The stall mitigation: MAVSDK re-sends the last setpoint every 50 ms by itself, so a stalled
+    control loop never trips PX4's offboard-loss failsafe. A watchdog *thread* (it runs even
+    while the event loop is blocked) sees no fresh ``send`` for ``stall_timeout`` and then
+    replaces the stale setpoint by zero velocity and stops offboard (MAVSDK commands HOLD),
+    through MAVSDK's synchronous plugin; ``watch()`` then returns True like SetpointSender's."""
+
+    def __init__(self, vehicle: MavsdkVehicle, stall_timeout: float = 0.8, clock=time.monotonic) -> None:
+        if not stall_timeout > 0:
+            raise ValueError(f"MavsdkSender: stall_timeout must be > 0, got {stall_timeout}")
+        self.vehicle = vehicle
+        self.stall_timeout = stall_timeout
+        self.clock = clock
+        self.last_time: float | None = None
+        self.last = None
+        self.stalled = False
+        self.stopped = False
+        self.stalled_event = asyncio.Event()
+        self.counts = dict(sent=0, stale=0, refused=0, invalid=0, handed=0)
+        self._slot = None
+        self._wake = asyncio.Event()
+
+    def send(self, sp, now: float | None = None) -> bool:
+        t = self.clock() if now is None else now
+        if self.stalled or self.stopped:
+            self.counts["refused"] += 1
+            return False
+        if (self.last_time is not None and t <= self.last_time) or self.clock() - t > self.stall_timeout:
+            self.counts["stale"] += 1
+            return False
+        try:
+            sp.check()
+            if sp.kind != "velocity":
+                raise SetpointError(f"MAVSDK backend: only velocity setpoints, not {sp.kind}")
+        except SetpointError:
+            self.counts["invalid"] += 1
+            raise
+        self._slot = sp.velocity
+        self.last, self.last_time = sp, t
+        self.counts["sent"] += 1
+        self._wake.set()
+        return True
+
+    def _stall_hold(self) -> None:
+        """Watchdog thread: stale setpoint -> zero velocity + offboard stop (HOLD), synchronously."""
+        from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
+
+        b = self.vehicle.backend
+        try:
+            b.offboard._plugin.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, b.yaw_deg))
+            b.offboard._plugin.stop()
+        except Exception as e:  # logged; the daemon's restart path re-checks the mode
+            log.error("sysid %s: stall HOLD through MAVSDK failed: %s", b.target_system, e)
+
+    def _watchdog(self, done) -> None:
+        period = self.stall_timeout / 5
+        while not (self.stopped or done.is_set()):
+            last = self.last_time
+            if last is not None and self.clock() - last > self.stall_timeout:
+                self.stalled = True
+                log.warning("sysid %s: no fresh setpoint for %.2f s (> %.2f s): MAVSDK would resend the "
+                            "stale one; commanded zero velocity and HOLD", self.vehicle.target_system,
+                            self.clock() - last, self.stall_timeout)
+                self._stall_hold()
+                return
+            done.wait(period)
+
+    async def watch(self) -> bool:
+        """Hand sends to MAVSDK until a stall (True, after the HOLD) or ``stop()`` (False)."""
+        import threading
+
+        done = threading.Event()
+        dog = threading.Thread(target=self._watchdog, args=(done,), daemon=True,
+                               name=f"mavsdk-watchdog-{self.vehicle.target_system}")
+        dog.start()
+        try:
+            while not self.stopped:
+                if self.stalled:
+                    await asyncio.to_thread(dog.join)
+                    self.stalled_event.set()
+                    return True
+                try:
+                    await asyncio.wait_for(self._wake.wait(), self.stall_timeout / 5)
+                except TimeoutError:
+                    continue
+                self._wake.clear()
+                v, self._slot = self._slot, None
+                if v is not None and not self.stalled and not self.stopped:
+                    await self.vehicle.backend._vel(v, None)
+                    self.counts["handed"] += 1
+            return False
+        finally:
+            done.set()
+
+    def reset(self) -> None:
+        self.stalled = False
+        self.stalled_event.clear()
+        self.last_time = None
+
+    def stop(self) -> None:
+        self.stopped = True
+        self.stalled_event.set()
