@@ -199,3 +199,26 @@ async def test_do_set_mode_posctl_shows_in_heartbeat(tmp_path, port_plan):
             assert hb.get_srcSystem() == 2 and sim.mode(1) == "POSCTL" and sim.mode(0) != "POSCTL"
         finally:
             c.close()
+
+
+# ---------------------------------------------------------------------- the CLI
+
+async def _cli(*args):
+    import sys
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "offboard.cli", "sim", "--formation", str(CUBE), *args, cwd=ROOT,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    out, err = await asyncio.wait_for(proc.communicate(), 30)
+    return proc.returncode, out.decode(), err.decode()
+
+
+async def test_cli_runs_a_paper_scenario_and_a_world_file(port_plan, tmp_path):
+    for scenario in ("configs/scenarios/case2_external_disturbance.yaml", "configs/worlds/cube-disturbance.yaml"):
+        rc, out, err = await _cli("--scenario", scenario, "--port-offset", str(port_plan.offset),
+                                  "--duration", "0.5", "--speed", "4", "--no-camera")
+        assert rc == 0 and "stopped at" in out, err
+    bad = tmp_path / "w.yaml"
+    bad.write_text("wind:\n  velocity_ned: [0, 3]\n")
+    rc, out, err = await _cli("--scenario", str(bad), "--port-offset", str(port_plan.offset))
+    lines = err.strip().splitlines()
+    assert rc == 1 and len(lines) == 1 and "w.yaml:2: wind.velocity_ned: must be a list of 3" in lines[0], err
