@@ -142,6 +142,19 @@ def airborne_layout(shape: np.ndarray, altitude_m: float = 5.0) -> np.ndarray:
     return shape
 
 
+def _plant_spec_ned(spec, dim: int, frame: str):
+    """A scenario's plant spec for the simulator's 3D NED state: a step disturbance's vector
+    ``value`` (2D: [e, n] or [x, y]; 3D ENU: [e, n, u]) becomes the NED vector (the 2D vertical 0).
+    Scalars and sinusoids (the same on every axis) and f, b are kept as they are."""
+    d = spec.get("disturbance") if isinstance(spec, dict) else None
+    if not (isinstance(d, dict) and d.get("kind") == "step" and isinstance(d.get("value"), list)):
+        return spec
+    v = [float(x) for x in d["value"]] + [0.0] * (3 - len(d["value"]))
+    if frame == "enu":  # a 2D ENU formation embeds as (e, n, 0), like its positions
+        v = [v[1], v[0], -v[2]]
+    return {**spec, "disturbance": {**d, "value": v[:3]}}
+
+
 # ---------------------------------------------------------------------- the config
 
 def _tuple3(a) -> tuple[tuple[float, float, float], ...]:
@@ -298,9 +311,10 @@ class WorldConfig:
             p0 = p0[:, [1, 0, 2]] * np.array([1.0, 1.0, -1.0])
         lowest = float(-p0[:, 2].max())  # height of the lowest vehicle
         spawn = p0 - np.array([0.0, 0.0, max(0.0, min_altitude_m - lowest)])
+        spec = _plant_spec_ned(scenario.plant_spec, f.dim, f.frame)
         specs = [None] * f.n
         for k in f.follower_idx:
-            specs[int(k)] = scenario.plant_spec
+            specs[int(k)] = spec
         return cls(ids=tuple(f.ids), spawn=_tuple3(spawn), airborne=(True,) * f.n, plant_specs=tuple(specs),
                    source=scenario.source, **overrides)
 
@@ -480,10 +494,20 @@ def _load(path, formation: Formation) -> WorldConfig:
     wind = _params(y, "wind", data.get("wind"), WindParams, WindParams())
     # plants: followers get `plant`, `plants` overrides per agent
     from offboard.sim.plants import build_plant
+
+    def check_3d(plant, fld: str) -> None:
+        # the simulator's state is 3D NED: a 2-vector step disturbance would fail mid-flight
+        z = np.zeros((1, 3))
+        t = float(getattr(getattr(plant, "disturbance", None), "t0", 0.0)) + 1.0
+        try:
+            plant.acceleration(t, z, z, z)
+        except ValueError:
+            raise y.error(f"{fld}.disturbance.value", "must be a number or 3 numbers (NED)") from None
+
     specs: list = [None] * len(ids)
     if data.get("plant") is not None:
         try:
-            build_plant(data["plant"], y.where)
+            check_3d(build_plant(data["plant"], y.where), "plant")
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         for k in formation.follower_idx:
@@ -493,7 +517,8 @@ def _load(path, formation: Formation) -> WorldConfig:
             specs[formation.index(a)] = None
             continue
         try:
-            build_plant(spec, lambda fld, a=a: y.where(f"plants.{a}.{fld.split('.', 1)[1]}" if "." in fld else f"plants.{a}"))
+            check_3d(build_plant(spec, lambda fld, a=a: y.where(f"plants.{a}.{fld.split('.', 1)[1]}"
+                                                               if "." in fld else f"plants.{a}")), f"plants.{a}")
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         specs[formation.index(a)] = spec

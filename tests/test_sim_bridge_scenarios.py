@@ -89,6 +89,21 @@ def test_scenario_low_starts_are_lifted_and_mismatch_is_a_located_error(tmp_path
         load_world(bad, load_formation(CUBE))
 
 
+def test_2d_step_disturbance_becomes_a_ned_vector(tmp_path):
+    """case3 (2D pentagon, ENU): d = [1, 1] (e, n) after 10 s -> NED [1, 1, 0] on the followers; a
+    2-vector step in a world file (3D NED state) is a located error, not a mid-flight crash."""
+    pent = load_formation(ROOT / "configs/formations/pentagon.yaml")
+    w = load_world(ROOT / "configs/scenarios/case3_comparison.yaml", pent)
+    k = int(pent.follower_idx[0])
+    z = np.zeros((1, 3))
+    assert np.allclose(w.plants()[k].acceleration(11.0, z, z, z), [[1, 1, 0]])
+    assert np.allclose(w.spawn_ned[:, 2], -2.0)  # 2D: flown in the plane 2 m up
+    bad = tmp_path / "w.yaml"
+    bad.write_text("plants:\n  3: {model: double_integrator, disturbance: {kind: step, t0: 1, value: [1, 1]}}\n")
+    with pytest.raises(ConfigError, match=r"w\.yaml:2: plants\.3\.disturbance\.value: must be a number or 3"):
+        load_world(bad, load_formation(CUBE))
+
+
 # ---------------------------------------------------------------------- over UDP
 
 def _airborne_trio(tmp_path, plants: str = "", altitude: float = 5.0):
