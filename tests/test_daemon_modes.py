@@ -43,6 +43,7 @@ from offboard.flightlog import read_log
 from offboard.formation import bearing_error, bearings
 from offboard.formation_file import load_formation
 from offboard.reference import LeaderTracker
+from sim_bridge.physics import SetpointKind
 from sim_bridge.server import SimBridge
 from test_daemon_flight import (PENTAGON, PENTAGON_SCALE, PHYSICS_HZ, TEST_EXTRA, TEST_RATE_HZ, fly_swarm,
                                 perturbed_world)
@@ -61,10 +62,10 @@ FLIGHT_S = 30.0
 
 async def sample_truth(sim, done: asyncio.Event, out: list) -> None:
     """(wall time, truth positions (n, 3) world NED, the estimate's smooth position and velocity
-    biases (n, 3) each, simulator time) every 0.2 s."""
+    biases (n, 3) each, simulator time, the setpoint kind each vehicle's controller applies) every 0.2 s."""
     while not done.is_set():
         pos_bias, vel_bias = sim.parts.estimator.bias()
-        out.append((time.time(), sim.fleet.pos.copy(), pos_bias.copy(), vel_bias.copy(), sim.t))
+        out.append((time.time(), sim.fleet.pos.copy(), pos_bias.copy(), vel_bias.copy(), sim.t, sim.fleet.kind.copy()))
         await asyncio.sleep(0.2)
 
 
@@ -123,7 +124,7 @@ async def test_acceleration_bearing_pd_and_sinusoid_reference(port_plan, tmp_pat
             continue
         tracker = LeaderTracker(c.reference, np.asarray(c.reference_config.start_position, float), c.control.leader_kp)
         ctrl_err, raw_err, bias_norm = [], [], []
-        for (t, pos, pos_bias, vel_bias, _), m in zip(samples, tm):
+        for (t, pos, pos_bias, vel_bias, *_), m in zip(samples, tm):
             if 5.0 <= m < FLIGHT_S:  # after the start transient (the leaders are at p_start before)
                 truth_local = pos[k] - home[k]
                 ref = tracker.p_ref(m)
@@ -151,7 +152,9 @@ async def test_acceleration_bearing_pd_and_sinusoid_reference(port_plan, tmp_pat
         assert c90 < LEADER_TRACK_BOUND and cmed < LEADER_TRACK_MEDIAN, (a, c90, cmed, cmax)
         assert r90 < LEADER_TRACK_BOUND + omax, (a, r90, omax)
 
-    # --- the flight logs: each daemon streamed the setpoint kind its config asks for while flying
+    # --- the flight logs: each daemon streamed the setpoint kind its config asks for while flying,
+    # and the simulator's controller applied it (a bearing hold would briefly be velocity: 90 %)
+    applied = np.array([kind for (*_, kind), m in zip(samples, tm) if 2.0 <= m < FLIGHT_S - 1.0])
     for s, c in zip(summaries, cfgs):
         lg = read_log(s["log"])
         print(f"vehicle {c.vehicle.id} events: {[e for e in lg.data['event'] if e]}")
@@ -160,5 +163,8 @@ async def test_acceleration_bearing_pd_and_sinusoid_reference(port_plan, tmp_pat
         kinds = set(lg.data["sp_kind"][flying])
         want = "velocity" if c.is_leader else FOLLOWER_MODES[c.vehicle.id][1]
         assert kinds == {want}, (c.vehicle.id, c.control.law, kinds)
+        k = list(f.ids).index(c.vehicle.id)
+        share = float(np.mean(applied[:, k] == int(SetpointKind[want.upper()])))
+        assert share > 0.9, (c.vehicle.id, want, share)
         assert (lg.header["law"], lg.header["setpoint"]) == (c.control.law, c.control.setpoint)
         assert lg.data["state"][-1] == "stopped"
