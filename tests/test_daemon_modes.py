@@ -117,7 +117,7 @@ async def test_acceleration_bearing_pd_and_sinusoid_reference(port_plan, tmp_pat
                     for a in FOLLOWER_MODES}
     at_start = follower_errors(samples[int(np.argmin(np.abs(tm)))][1], fn)  # still holding where they climbed
 
-    # --- leaders track p_ref(t), truth corrected by the simulator's smooth estimate bias
+    # --- leaders track p_ref(t): truth corrected by the simulator's smooth estimate offset
     track = {}
     for k, c in enumerate(cfgs):
         if not c.is_leader:
@@ -157,7 +157,6 @@ async def test_acceleration_bearing_pd_and_sinusoid_reference(port_plan, tmp_pat
     applied = np.array([kind for (*_, kind), m in zip(samples, tm) if 2.0 <= m < FLIGHT_S - 1.0])
     for s, c in zip(summaries, cfgs):
         lg = read_log(s["log"])
-        print(f"vehicle {c.vehicle.id} events: {[e for e in lg.data['event'] if e]}")
         flying = lg.data["state"] == "flying"
         assert flying.sum() > 0.5 * FLIGHT_S * TEST_RATE_HZ, (c.vehicle.id, flying.sum())  # one row per tick
         kinds = set(lg.data["sp_kind"][flying])
