@@ -91,7 +91,7 @@ def test_closed_loop_tracks_moving_leaders_with_disturbance():
     est = []
     out = simulate(F, "ndo_backstepping", {}, perturbed_start(F, 0.5, seed=4), T=6.0, dt=2e-3,
                    v0=[1.0, 1.0, 1.0], disturbance=lambda t: dist,
-                   record=lambda k, ctl: est.append(np.max(np.abs(ctl.E_hat - dist))))
+                   record=lambda k, ctl, v_f: est.append(np.max(np.abs(ctl.E_hat - dist))))
     assert est[0] == pytest.approx(1.0)  # Ehat(0) = 0
     assert max(est[500:]) < 1e-6
     assert out["error"] < 1e-3, out["error"]
