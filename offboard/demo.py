@@ -21,7 +21,6 @@ import asyncio
 import csv
 import json
 import math
-import shutil
 import signal
 import sys
 import time

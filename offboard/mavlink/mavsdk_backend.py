@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from .setpoints import SetpointError, _vec3
+from .setpoints import SetpointError, SetpointSender, _vec3
 
 log = logging.getLogger(__name__)
 
@@ -345,7 +345,7 @@ class MavsdkVehicle:
         await self.backend.close()
 
 
-class MavsdkSender:
+class MavsdkSender(SetpointSender):
     """SetpointSender's interface (``send(sp, now)``, ``watch()``, ``stop()``, ``reset()``) over
     MAVSDK, velocity setpoints only. ``send`` is synchronous: it leaves the newest velocity in a
     slot that ``watch()`` hands to MAVSDK (one writer, newest wins).
@@ -357,40 +357,16 @@ class MavsdkSender:
     through MAVSDK's synchronous plugin; ``watch()`` then returns True like SetpointSender's."""
 
     def __init__(self, vehicle: MavsdkVehicle, stall_timeout: float = 0.8, clock=time.monotonic) -> None:
-        if not stall_timeout > 0:
-            raise ValueError(f"MavsdkSender: stall_timeout must be > 0, got {stall_timeout}")
-        self.vehicle = vehicle
-        self.stall_timeout = stall_timeout
-        self.clock = clock
-        self.last_time: float | None = None
-        self.last = None
-        self.stalled = False
-        self.stopped = False
-        self.stalled_event = asyncio.Event()
-        self.counts = dict(sent=0, stale=0, refused=0, invalid=0, handed=0)
+        super().__init__(vehicle, stall_timeout, clock)
+        self.counts["handed"] = 0
         self._slot = None
         self._wake = asyncio.Event()
 
-    def send(self, sp, now: float | None = None) -> bool:
-        t = self.clock() if now is None else now
-        if self.stalled or self.stopped:
-            self.counts["refused"] += 1
-            return False
-        if (self.last_time is not None and t <= self.last_time) or self.clock() - t > self.stall_timeout:
-            self.counts["stale"] += 1
-            return False
-        try:
-            sp.check()
-            if sp.kind != "velocity":
-                raise SetpointError(f"MAVSDK backend: only velocity setpoints, not {sp.kind}")
-        except SetpointError:
-            self.counts["invalid"] += 1
-            raise
+    def _deliver(self, sp) -> None:
+        if sp.kind != "velocity":
+            raise SetpointError(f"MAVSDK backend: only velocity setpoints, not {sp.kind}")
         self._slot = sp.velocity
-        self.last, self.last_time = sp, t
-        self.counts["sent"] += 1
         self._wake.set()
-        return True
 
     def _stall_hold(self) -> None:
         """Watchdog thread: stale setpoint -> zero velocity + offboard stop (HOLD), synchronously."""
@@ -443,11 +419,4 @@ class MavsdkSender:
         finally:
             done.set()
 
-    def reset(self) -> None:
-        self.stalled = False
-        self.stalled_event.clear()
-        self.last_time = None
 
-    def stop(self) -> None:
-        self.stopped = True
-        self.stalled_event.set()

@@ -176,13 +176,17 @@ class SetpointSender:
             return False
         try:
             sp.check()
+            self._deliver(sp)
         except SetpointError:
             self.counts["invalid"] += 1
             raise
-        send_setpoint(self.vehicle, sp)
         self.last, self.last_time = sp, t
         self.counts["sent"] += 1
         return True
+
+    def _deliver(self, sp: Setpoint) -> None:
+        """Put a checked, fresh setpoint on the wire (the MAVSDK backend overrides this)."""
+        send_setpoint(self.vehicle, sp)
 
     def send_velocity(self, v, yaw: float | None = None, now: float | None = None) -> bool:
         """Same interface as the MAVSDK backend's ``send_velocity``."""

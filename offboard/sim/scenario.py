@@ -159,7 +159,7 @@ def load_scenario(path: str | Path) -> Scenario:
         formation = load_formation(full)
     except FormationError as exc:
         raise y.error("formation", f"{exc}") from None
-    d, ids = formation.dim, formation.ids
+    d = formation.dim
     leader_ids = formation.leaders
     follower_ids = formation.followers
 

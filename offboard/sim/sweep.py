@@ -91,7 +91,7 @@ def _random_starts(rng, f: Formation, count: int, cfg: SweepConfig) -> np.ndarra
 
 def union(formations: list[Formation], name: str) -> tuple[Formation, np.ndarray]:
     """The disjoint union (agents and edges of component k offset), and each agent's component."""
-    ids, leaders, edges, g, nominal, lp, groups = [], [], [], [], [], [], []
+    ids, leaders, edges, g, groups = [], [], [], [], []
     off = 0
     for k, f in enumerate(formations):
         ids += [off + a for a in range(f.n)]
