@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from offboard.bearings.attitude import to_dcm
+
 G = 9.80665  # m/s^2, +z (down) in NED
 PLANT_ACC_MAX = 100.0  # m/s^2 per axis: plant accelerations are clipped (non-finite -> the thrust alone)
 
@@ -562,15 +564,9 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
 
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
-    """(n, 4) wxyz -> (n, 3, 3) rotation matrices (normalises q)."""
+    """(n, 4) wxyz -> (n, 3, 3) rotation matrices (normalises q; offboard.bearings.attitude.to_dcm)."""
     q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-    ], axis=-2)
+    return to_dcm(q / np.linalg.norm(q, axis=-1, keepdims=True))
 
 
 def rotation_to_euler(R: np.ndarray) -> np.ndarray:

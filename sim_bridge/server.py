@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from offboard.bearings.attitude import to_dcm
 from offboard.ports import PortPlan
 from sim_bridge import telemetry as tm
 from sim_bridge.params import ParamTable
@@ -537,7 +538,7 @@ class SimBridge:
     def body_to_ned(self, k: int) -> np.ndarray:
         if self._att_cache is None or self._att_cache[0] != self.steps:
             q, _ = self.fleet.attitude()
-            self._att_cache = (self.steps, tm.quat_to_dcm(np.asarray(q, float)))
+            self._att_cache = (self.steps, to_dcm(np.asarray(q, float)))
         return self._att_cache[1][k]
 
     def _apply_setpoint(self, k: int, sp: Setpoint) -> None:

@@ -18,6 +18,8 @@ from functools import cached_property
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from offboard.bearings.attitude import to_dcm
+from offboard.geodesy import GeoReference
 from sim_bridge.wire import FrameEncoder
 
 HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 30, 31
@@ -40,7 +42,6 @@ GCS_RATES = {HEARTBEAT: 1.0, SYS_STATUS: 1.0, ATTITUDE: 0.0, ATTITUDE_QUATERNION
              LOCAL_POSITION_NED: 0.0, GLOBAL_POSITION_INT: 2.0, HIL_STATE_QUATERNION: 0.0,
              HOME_POSITION: 0.5, EXTENDED_SYS_STATE: 1.0}
 
-EARTH_RADIUS_M = 6378137.0
 PX4_FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 official
 PX4_CAPABILITIES = (1 | 4 | 8 | 16 | 32 | 64 | 128 | 256 | 8192)  # mission float/int, command_int, bytewise
                                                                  # params, ftp, attitude/local/global targets, mavlink2
@@ -77,10 +78,7 @@ class Snapshot:
         return self.local_array.tolist()
 
     def _global(self, pos_local, vel):
-        lat0 = np.radians(self.home_lla[:, 0])
-        lat = self.home_lla[:, 0] + np.degrees(pos_local[:, 0] / EARTH_RADIUS_M)
-        lon = self.home_lla[:, 1] + np.degrees(pos_local[:, 1] / (EARTH_RADIUS_M * np.cos(lat0)))
-        alt = self.home_lla[:, 2] - pos_local[:, 2]
+        lat, lon, alt = GeoReference(*self.home_lla.T).to_geodetic(pos_local)  # per-vehicle homes
         return np.column_stack([
             np.round(lat * 1e7), np.round(lon * 1e7), np.round(alt * 1000), np.round(-pos_local[:, 2] * 1000),
             np.clip(np.round(vel * 100), -32768, 32767)[:, 0], np.clip(np.round(vel * 100), -32768, 32767)[:, 1],
@@ -121,21 +119,12 @@ class Snapshot:
         """Specific force in body axes, milli-g (HIL_STATE_QUATERNION)."""
         q, _ = self.attitude
         f = np.asarray(self.fleet.acc, float) - np.array([0.0, 0.0, 9.80665])
-        body = np.einsum("nji,nj->ni", quat_to_dcm(q), f)
+        body = np.einsum("nji,nj->ni", to_dcm(q), f)
         return np.clip(np.round(body / 9.80665 * 1000), -32768, 32767).astype(int)
 
     @cached_property
     def accel_mg(self) -> list:
         return self.accel_mg_array.tolist()
-
-
-def quat_to_dcm(q: np.ndarray) -> np.ndarray:
-    """(n, 4) wxyz body->NED quaternions -> (n, 3, 3) rotation matrices (v_ned = R v_body)."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
 def send(mav, msg_id: int, k: int, snap: Snapshot, vehicle, errors: int = 0) -> bool:

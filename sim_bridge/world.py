@@ -46,12 +46,12 @@ from pathlib import Path
 import numpy as np
 
 from offboard.formation import Formation, FormationError
+from offboard.geodesy import GeoReference
 from offboard.yamlfile import ConfigError, LocatedYaml
 from sim_bridge.camera import CameraParams
 from sim_bridge.estimator import DelayParams, EstimateParams
 from sim_bridge.physics import VehicleLimits
 
-EARTH_RADIUS_M = 6378137.0  # WGS-84 equatorial radius
 PX4_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default PX4_HOME_LAT / LON / ALT
 SHEAR = np.array([0.5, 0.25])  # ground layout: stacked vehicles move by SHEAR * height
 
@@ -77,19 +77,12 @@ class WindParams:
 
 def ned_to_geodetic(ned, origin=PX4_HOME) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World NED (..., 3) metres -> (lat deg, lon deg, alt m AMSL), flat earth about ``origin``."""
-    ned = np.asarray(ned, dtype=float)
-    lat0, lon0, alt0 = origin
-    lat = lat0 + np.degrees(ned[..., 0] / EARTH_RADIUS_M)
-    lon = lon0 + np.degrees(ned[..., 1] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-    return lat, lon, alt0 - ned[..., 2]
+    return GeoReference(*origin).to_geodetic(ned)
 
 
 def geodetic_to_ned(lat, lon, alt, origin=PX4_HOME) -> np.ndarray:
     """Inverse of ``ned_to_geodetic``: (..., 3) world NED metres."""
-    lat0, lon0, alt0 = origin
-    n = np.radians(np.asarray(lat, float) - lat0) * EARTH_RADIUS_M
-    e = np.radians(np.asarray(lon, float) - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
-    return np.stack(np.broadcast_arrays(n, e, alt0 - np.asarray(alt, float)), axis=-1)
+    return GeoReference(*origin).to_ned(lat, lon, alt)
 
 
 # ---------------------------------------------------------------------- spawn layouts

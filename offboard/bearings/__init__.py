@@ -15,7 +15,11 @@ __all__ = ["AttitudeHistory", "BearingBook", "BearingMeasurement", "BearingSnaps
 
 
 def __getattr__(name: str):
-    if name in ("SitlVirtualCamera", "GeoReference"):
+    if name == "GeoReference":
+        from ..geodesy import GeoReference
+
+        return GeoReference
+    if name == "SitlVirtualCamera":
         from . import virtual_camera
 
         return getattr(virtual_camera, name)
