@@ -189,17 +189,25 @@ class Daemon:
             pass
         return None
 
-    async def _connect(self) -> bool:
-        self.transition(Mode.CONNECTING, f"waiting for HEARTBEAT of sysid {self.cfg.vehicle.sysid} on {self.cfg.vehicle.url}")
+    async def _retry_until_stopped(self, attempt, errors, what: str):
+        """``await attempt()`` until it returns a result or the stop event comes (then None);
+        ``errors`` (exception types) mean "not yet" and are logged once per try."""
+        self.transition(Mode.CONNECTING, what)
         while not self.stop.is_set():
             try:
-                got = await self._wait(self.vehicle.wait_heartbeat(5.0))
-            except TimeoutError as exc:
+                got = await self._wait(attempt())
+            except errors as exc:
                 self.log.info("vehicle %s: %s; still waiting", self.id, exc)
                 continue
             if got is not None:
-                return True
-        return False
+                return got
+        return None
+
+    async def _connect(self) -> bool:
+        v = self.cfg.vehicle
+        got = await self._retry_until_stopped(lambda: self.vehicle.wait_heartbeat(5.0), TimeoutError,
+                                              f"waiting for HEARTBEAT of sysid {v.sysid} on {v.url}")
+        return got is not None
 
     def _hold_fn(self):
         """Setpoint stream during the handshake: hold the point where we are (if airborne and
@@ -593,16 +601,9 @@ class Daemon:
         from .mavlink.mavsdk_backend import MavsdkBackendError, MavsdkVehicle
 
         v = self.cfg.vehicle
-        self.transition(Mode.CONNECTING, f"MAVSDK: waiting for autopilot sysid {v.sysid} on {v.url}")
-        while not self.stop.is_set():
-            try:
-                got = await self._wait(MavsdkVehicle.connect(v.url, v.sysid, timeout=5.0, log=self.log))
-            except MavsdkBackendError as exc:
-                self.log.info("vehicle %s: %s; still waiting", self.id, exc)
-                continue
-            if got is not None:
-                return got
-        return None
+        return await self._retry_until_stopped(
+            lambda: MavsdkVehicle.connect(v.url, v.sysid, timeout=5.0, log=self.log), MavsdkBackendError,
+            f"MAVSDK: waiting for autopilot sysid {v.sysid} on {v.url}")
 
     async def run(self) -> dict:
         """Fly until stopped; returns the summary (also for a failed handshake)."""
