@@ -42,6 +42,7 @@ from .flightlog import FlightLog, formation_header, versions  # noqa: E402
 from .formation import bearing_error  # noqa: E402
 from .reference import LeaderTracker  # noqa: E402
 from .safety import Envelope, Mode, Setpoint, Supervisor  # noqa: E402
+from .sim.metrics import convergence_time  # noqa: E402
 
 CONVERGENCE_THRESHOLD = 0.1  # own-edge bearing error that counts as "converged" (summary)
 EXIT_OK, EXIT_ERROR, EXIT_HANDSHAKE, EXIT_STOP_UNCONFIRMED, EXIT_LEFT_OFFBOARD = 0, 1, 3, 4, 5
@@ -658,12 +659,10 @@ class Daemon:
         be = finite_mean([r[1] for r in tail if math.isfinite(r[1])])
         ve = finite_mean([r[2] for r in tail if math.isfinite(r[2])])
         conv = None
-        for idx in range(len(h) - 1, -1, -1):  # last time the error was above the threshold
-            if not (h[idx][1] < CONVERGENCE_THRESHOLD):
-                conv = h[idx + 1][0] if idx + 1 < len(h) else None
-                break
-        else:
-            conv = h[0][0] if h else None
+        if h:  # the paper's CT: time after which the own-edge error stays below the threshold
+            t = np.array([r[0] for r in h])
+            ct = float(convergence_time(t, np.array([r[1] for r in h]), np.ones(t.size, bool), CONVERGENCE_THRESHOLD))
+            conv = ct if math.isfinite(ct) else None
         return {"vehicle": self.id, "role": self.cfg.role, "bearing_error": _num(be), "velocity_error": _num(ve),
                 "convergence_time_s": _num(conv), "convergence_threshold": CONVERGENCE_THRESHOLD,
                 "exit_code": self.outcome.exit_code, "reason": self.outcome.reason,

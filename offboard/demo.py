@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .formation import Formation, FormationError, bearings
+from .sim import metrics
 from .ports import PortPlan, busy_ports, find_free_offset
 from .reference import Reference
 
@@ -102,12 +103,8 @@ def agent_bearing_errors(formation: Formation, pos: np.ndarray) -> np.ndarray:
 
 def convergence_time(t: np.ndarray, err: np.ndarray, bound: float) -> np.ndarray:
     """Earliest t after which err stays below ``bound`` to the end; inf if it ends above.
-    (T,), (T, k) -> (k,). NaN counts as above."""
-    above = ~(err < bound)
-    last = above.shape[0] - 1 - np.argmax(above[::-1], axis=0)
-    any_above = above.any(axis=0)
-    ct = np.where(any_above, t[np.minimum(last + 1, t.size - 1)], t[0])
-    return np.where(any_above & (last == t.size - 1), np.inf, ct)
+    (T,), (T, k) -> (k,). NaN counts as above. The paper's CT of offboard.sim.metrics."""
+    return metrics.convergence_time(t, err, np.ones(t.shape[0], bool), bound)
 
 
 @dataclass(frozen=True)
