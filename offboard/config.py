@@ -36,6 +36,7 @@ DAEMON_GAINS: dict[str, dict[str, Any]] = {
                          "k_cross": 0.5, "alphadot_tau": 0.3, "filter_cutoff_hz": 2.0,
                          "observer_arg_limit": 3.0, "observer_max_substep": 0.02},
     "bearing_pd": {"kp": 1.0, "kd": 1.5, "gdot_tau": 0.3},
+    "bearing_plain": {"k": 3.0, "kv": 2.0},
 }
 
 
@@ -65,7 +66,7 @@ class ControlConfig:
     def controller_gains(self, limits: Limits) -> dict:
         """Daemon defaults, overridden by the config, plus the protection limits from ``limits``."""
         out = dict(DAEMON_GAINS[self.law])
-        if self.law == "ndo_backstepping":
+        if self.law in ("ndo_backstepping", "bearing_plain"):
             out.update(max_speed=limits.max_speed, max_accel=limits.max_accel)
         else:
             out.update(max_accel=limits.max_accel)

@@ -469,6 +469,8 @@ class Daemon:
             elif cfg.control.law == "ndo_backstepping":
                 alpha = np.asarray(self.ctrl.alpha)[0]
                 sp = Setpoint.vel(v0 + alpha)
+            elif hasattr(self.ctrl, "velocity_command"):  # a velocity-level law
+                sp = Setpoint.vel(np.asarray(self.ctrl.velocity_command)[0])
             else:  # bearing_pd has no virtual velocity: integrate its acceleration into a command
                 if self._v_cmd is None:
                     self._v_cmd = v.copy() if np.all(np.isfinite(v)) else np.zeros(3)

@@ -10,13 +10,15 @@ from .backstepping import NDOBacksteppingController, bearing_term
 from .bearing_based import BearingBasedReference
 from .edges import EdgeSet
 from .filters import ButterworthFilter, DirtyDerivative, saturate_norm
-from .gains import BacksteppingGains, BearingBasedGains, PDGains, gains_from_dict
+from .gains import BacksteppingGains, BearingBasedGains, PDGains, PlainGains, gains_from_dict
 from .observer import NonlinearDisturbanceObserver, sinh_limited
 from .pd import BearingOnlyPD
+from .plain import BearingPlain
 
 LAWS = {
     "ndo_backstepping": (NDOBacksteppingController, BacksteppingGains),
     "bearing_pd": (BearingOnlyPD, PDGains),
+    "bearing_plain": (BearingPlain, PlainGains),
     # Not bearing-only (needs relative positions and velocities): a reference for the simulator.
     "bearing_based_reference": (BearingBasedReference, BearingBasedGains),
 }
@@ -31,7 +33,7 @@ def make_controller(law: str, edges: EdgeSet, gains_dict: dict | None = None, ba
 
 
 __all__ = [
-    "LAWS", "make_controller", "EdgeSet", "NDOBacksteppingController", "BearingOnlyPD", "BearingBasedReference",
+    "LAWS", "make_controller", "EdgeSet", "NDOBacksteppingController", "BearingOnlyPD", "BearingPlain", "PlainGains", "BearingBasedReference",
     "BacksteppingGains", "PDGains", "BearingBasedGains", "gains_from_dict", "bearing_term",
     "ButterworthFilter", "DirtyDerivative", "saturate_norm", "NonlinearDisturbanceObserver", "sinh_limited",
 ]

@@ -97,6 +97,23 @@ class PDGains:
 
 
 @dataclass(frozen=True)
+class PlainGains:
+    """Plain bearing-only velocity law: v = v0 + k b; kv is the velocity-error gain used in
+    acceleration mode. k = 3 was tuned on PX4 SIH (docs/px4-sitl.md)."""
+
+    k: float = 3.0
+    kv: float = 2.0
+    max_speed: float | None = None
+    max_accel: float | None = None
+
+    def __post_init__(self) -> None:
+        _check(self, "k", positive=True)
+        _check(self, "kv", positive=True)
+        _check(self, "max_speed", positive=True, optional=True)
+        _check(self, "max_accel", positive=True, optional=True)
+
+
+@dataclass(frozen=True)
 class BearingBasedGains:
     """Zhao-Zelazo bearing-based double-integrator law (needs relative positions)."""
 
