@@ -13,6 +13,11 @@ about ``reference`` (default: the first position received) on PX4's spherical ea
 flat-earth error grows with distance squared and stays below 1 cm within 300 m of it.
 Times: the vehicles' ``time_boot_ms`` is not UNIX time, so telemetry is stamped on arrival
 (``time.time()``) and positions are extrapolated to the exposure time with the reported velocity.
+
+Sources (``positions``): "estimate" forms bearings from GLOBAL_POSITION_INT and ATTITUDE(_QUATERNION)
+(PX4's estimate); "truth" from the SIH display link's HIL_STATE_QUATERNION (sih_truth.py), as a
+real camera sees true relative positions. Both convert lat/lon/alt with the one ``reference``.
+``recorder`` (``SampleRecorder``) gets a row per received position sample of either source.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
+import json  # noqa: E402
 import math  # noqa: E402
 import signal  # noqa: E402
 import socket  # noqa: E402
@@ -40,7 +46,11 @@ from ..ports import PortPlan  # noqa: E402
 from . import attitude as att  # noqa: E402
 from .camera_model import CameraFrame, CameraModel, CameraParams  # noqa: E402
 from .measurement import BearingMeasurement  # noqa: E402
+from .sih_truth import TRUTH_BASE, SihTruthReceiver, TruthBindError, extrapolate, parse_datagram  # noqa: E402
 from .sources import FrameQueue  # noqa: E402
+
+POSITION_SOURCES = ("truth", "estimate")
+NO_TRUTH_AFTER_S = 5.0  # warn when a vehicle's truth port stayed silent this long after start
 
 class _Protocol(asyncio.DatagramProtocol):
     def __init__(self, on_data, stats: Counter):
@@ -53,6 +63,58 @@ class _Protocol(asyncio.DatagramProtocol):
         self.stats["socket_errors"] += 1  # e.g. ICMP port unreachable: a daemon not listening yet
 
 
+class SampleRecorder:
+    """CSV of every received position sample (``COLUMNS``; NED m and m/s about the shared
+    reference), buffered and flushed at least every ``flush_every_s``; ``PATH.json`` gets the
+    reference once known. ``counts``: rows per source."""
+
+    COLUMNS = ("t", "sysid", "agent", "source", "n", "e", "d", "vn", "ve", "vd")
+
+    def __init__(self, path: str, flush_every_s: float = 1.0):
+        self.path = str(path)
+        self.sidecar = self.path + ".json"
+        self.flush_every_s = flush_every_s
+        self._f = open(self.path, "w", newline="")
+        self._f.write(",".join(self.COLUMNS) + "\n")
+        self._f.flush()
+        self._last_flush = time.monotonic()
+        self.counts: Counter = Counter()
+        self.reference_written = False
+
+    def row(self, t: float, sysid: int, agent: int, source: str, ned, vel) -> None:
+        self._f.write(f"{t:.6f},{sysid},{agent},{source},{ned[0]:.4f},{ned[1]:.4f},{ned[2]:.4f},"
+                      f"{vel[0]:.3f},{vel[1]:.3f},{vel[2]:.3f}\n")
+        self.counts[source] += 1
+        self.maybe_flush()
+
+    def maybe_flush(self) -> None:
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_every_s and not self._f.closed:
+            self._f.flush()
+            self._last_flush = now
+
+    def write_reference(self, reference: GeoReference, meta: dict) -> None:
+        doc = {"csv": os.path.basename(self.path), "columns": list(self.COLUMNS),
+               "reference": {"lat_deg": reference.lat_deg, "lon_deg": reference.lon_deg,
+                             "alt_m": reference.alt_m},
+               "frame": "local NED about reference, flat earth, radius 6371000 m (offboard/geodesy.py)",
+               "units": {"t": "UNIX s at arrival", "n,e,d": "m", "vn,ve,vd": "m/s"}, **meta}
+        tmp = self.sidecar + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(doc, f, indent=1)
+            f.write("\n")
+        os.replace(tmp, self.sidecar)
+        self.reference_written = True
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
 class SitlVirtualCamera:
     """Bearings of every vehicle from GCS-link telemetry (see the module docstring).
 
@@ -61,7 +123,11 @@ class SitlVirtualCamera:
     (default ``PortPlan(port_offset).camera(k)``); ``observer``: also yield this agent's frames;
     ``max_telemetry_age_s``: a vehicle with older position (or, when the model needs it,
     attitude) is absent from frames; ``request_rate_hz``: ask every vehicle for
-    GLOBAL_POSITION_INT and ATTITUDE_QUATERNION at this rate (MAV_CMD_SET_MESSAGE_INTERVAL).
+    GLOBAL_POSITION_INT and ATTITUDE_QUATERNION at this rate (MAV_CMD_SET_MESSAGE_INTERVAL);
+    ``positions``: "estimate" (GCS link) or "truth" (SIH display link); ``truth``: receive truth
+    (default: when ``positions="truth"`` or a ``recorder`` is given) on ``truth_host`` port
+    ``truth_port + sysid - 1`` (default ``truth_port`` 19410 + port_offset) or ``truth_ports``
+    (sysid -> port); ``recorder``: a ``SampleRecorder`` for every position sample.
     """
 
     def __init__(self, formation: Formation, params: CameraParams | None = None, *,
@@ -70,7 +136,10 @@ class SitlVirtualCamera:
                  sysid_map: dict | None = None, reference: GeoReference | None = None,
                  observer: int | None = None, max_telemetry_age_s: float = 1.0,
                  max_extrapolation_s: float = 0.5, request_rate_hz: float | None = None,
-                 rng: np.random.Generator | int | None = None, queue_size: int = 8):
+                 rng: np.random.Generator | int | None = None, queue_size: int = 8,
+                 positions: str = "estimate", truth: bool | None = None, truth_host: str = "127.0.0.1",
+                 truth_port: int | None = None, truth_ports: dict | None = None,
+                 recorder: SampleRecorder | None = None):
         self.formation = formation
         self.params = params or CameraParams()
         self.model = CameraModel(formation, self.params, rng)
@@ -103,10 +172,28 @@ class SitlVirtualCamera:
         self._t_att = np.full(n, -np.inf)
         self._addr: list = [None] * n
         self._asked = np.full(n, -np.inf)
+        self.stats: Counter = Counter()
+        if positions not in POSITION_SOURCES:
+            raise ValueError(f"positions: must be one of {POSITION_SOURCES}, got {positions!r}")
+        self.positions = positions
+        self.recorder = recorder
+        self._sysid_of = [None] * n  # vehicle index -> sysid
+        for s, k in self._index.items():
+            self._sysid_of[k] = s
+        self.truth: SihTruthReceiver | None = None
+        if truth or (truth is None and (positions == "truth" or recorder is not None)):
+            base = TRUTH_BASE + port_offset if truth_port is None else int(truth_port)
+            tports = ({s: base + s - 1 for s in self.sysid_map} if truth_ports is None
+                      else {int(s): int(p) for s, p in truth_ports.items()})
+            for s, p in tports.items():
+                if not 0 < p < 65536:
+                    raise ValueError(f"truth port of sysid {s}: {p} is not a UDP port (--truth-port)")
+            self.truth = SihTruthReceiver([tports.get(s) for s in self._sysid_of], self._sysid_of,
+                                          truth_host, self._truth_sample, self.stats)
+        self._started = -np.inf
         self._parser = mavlink2.MAVLink(None)
         self._parser.robust_parsing = True  # bad bytes come back as BAD_DATA messages
         self._tx = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
-        self.stats: Counter = Counter()
         self._queue_size = queue_size
         self._queue: FrameQueue | None = None
         self._gcs: asyncio.DatagramTransport | None = None
@@ -127,6 +214,13 @@ class SitlVirtualCamera:
         self._queue = FrameQueue(self._queue_size, self.stats)
         self._gcs, _ = await loop.create_datagram_endpoint(
             lambda: _Protocol(self.handle_datagram, self.stats), local_addr=(self.gcs_host, self._gcs_port))
+        if self.truth is not None:
+            try:
+                await self.truth.start()
+            except OSError:
+                self._gcs.close()
+                self._gcs = None
+                raise
         if self.send:
             try:  # unbound: the kernel picks the source port (and address) per destination
                 self._out, _ = await loop.create_datagram_endpoint(
@@ -134,7 +228,12 @@ class SitlVirtualCamera:
             except OSError:
                 self._gcs.close()
                 self._gcs = None
+                if self.truth is not None:
+                    self.truth.close()
                 raise
+        self._started = time.time()
+        if self.reference is not None:
+            self._reference_known("--ref")
         self._task = asyncio.create_task(self._run(), name="virtual-camera")
 
     async def close(self) -> None:
@@ -148,6 +247,10 @@ class SitlVirtualCamera:
         for tr in (self._gcs, self._out):
             if tr is not None:
                 tr.close()
+        if self.truth is not None:
+            self.truth.close()
+        if self.recorder is not None:
+            self.recorder.maybe_flush()
         self._gcs = self._out = None
         if self._queue is not None:
             self._queue.close()
@@ -169,24 +272,13 @@ class SitlVirtualCamera:
         """Parse one GCS-link datagram (never raises; bad data is counted)."""
         now = time.time() if now is None else now
         self.stats["datagrams"] += 1
-        parser = self._parser
-        try:
-            msgs = parser.parse_buffer(data) or []
-        except Exception:  # robust_parsing should prevent this; count it
-            msgs = []
-            self.stats["bad_data"] += 1
-        if parser.buf_len():  # a UDP datagram holds whole frames: leftovers are garbage, not a prefix
-            self.stats["bad_data"] += 1
-            parser.buf, parser.buf_index = bytearray(), 0
-            parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        msgs, bad = parse_datagram(self._parser, data)
+        self.stats["bad_data"] += bad
         for msg in msgs:
             self._message(msg, addr, now)
 
     def _message(self, msg, addr, now: float) -> None:
         kind = msg.get_type()
-        if kind == "BAD_DATA":
-            self.stats["bad_data"] += 1
-            return
         self.stats["messages"] += 1
         if msg.get_srcComponent() != mavlink2.MAV_COMP_ID_AUTOPILOT1:
             return
@@ -201,11 +293,14 @@ class SitlVirtualCamera:
                 self.stats["bad_position"] += 1
                 return
             if self.reference is None:
-                self.reference = GeoReference(lat, lon, alt)
+                self._set_reference(lat, lon, alt, "first estimate")
             self._pos[k] = self.reference.ned_of(lat, lon, alt)
             self._vel[k] = (msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01)
             self._t_pos[k] = now
             self.stats["positions"] += 1
+            if self.recorder is not None:
+                self.recorder.row(now, msg.get_srcSystem(), self.formation.ids[k], "estimate",
+                                  self._pos[k], self._vel[k])
         elif kind in ("ATTITUDE_QUATERNION", "ATTITUDE"):
             q = ((msg.q1, msg.q2, msg.q3, msg.q4) if kind == "ATTITUDE_QUATERNION"
                  else tuple(att.from_euler(msg.roll, msg.pitch, msg.yaw)))
@@ -222,6 +317,29 @@ class SitlVirtualCamera:
             self._maybe_request(k, now)
         elif kind == "COMMAND_ACK" and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             self.stats["interval_acks"] += 1
+
+    def _truth_sample(self, k: int, now: float, sample: tuple) -> None:
+        lat, lon, alt, _, vel = sample
+        if self.reference is None:
+            self._set_reference(lat, lon, alt, "first truth")
+        if self.recorder is not None:
+            self.recorder.row(now, self._sysid_of[k], self.formation.ids[k], "truth",
+                              self.reference.ned_of(lat, lon, alt), vel)
+
+    def _set_reference(self, lat: float, lon: float, alt: float, origin: str) -> None:
+        self.reference = GeoReference(lat, lon, alt)
+        self._reference_known(origin)
+
+    def _reference_known(self, origin: str) -> None:
+        if self.recorder is None or self.recorder.reference_written:
+            return
+        truth = None if self.truth is None else {
+            "host": self.truth.host,
+            "ports": {str(s): p for s, p in zip(self._sysid_of, self.truth.ports) if p is not None}}
+        self.recorder.write_reference(self.reference, {
+            "reference_from": origin, "positions": self.positions, "formation": str(self.formation.source),
+            "sysid_map": {str(s): a for s, a in self.sysid_map.items()}, "truth": truth,
+            "gcs": f"{self.gcs_host}:{self.gcs_port}", "started_unix": self._started if np.isfinite(self._started) else None})
 
     def _maybe_request(self, k: int, now: float) -> None:
         """Ask for position/attitude streams on first sight and again every 5 s while missing."""
@@ -242,11 +360,13 @@ class SitlVirtualCamera:
     # ------------------------------------------------------------ bearings out
     def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions (n, 3) NED extrapolated to ``t``, attitudes (n, 4) (NaN rows where unknown
-        or too old while the model needs them) and the (n,) mask of vehicles with fresh positions."""
-        age = t - self._t_pos
-        present = age <= self.max_telemetry_age_s
-        dt = np.clip(np.where(present, age, 0.0), 0.0, self.max_extrapolation_s)
-        pos = self._pos + self._vel * dt[:, None]
+        or too old while the model needs them) and the (n,) mask of vehicles with fresh positions,
+        from ``positions``' source."""
+        if self.positions == "truth":
+            return self.truth.table.state_at(t, self.reference, self.max_telemetry_age_s,
+                                             self.max_extrapolation_s)
+        pos, present = extrapolate(self._pos, self._vel, self._t_pos, t, self.max_telemetry_age_s,
+                                   self.max_extrapolation_s)
         q = self._q.copy()
         if self.params.needs_attitude:
             q[~(t - self._t_att <= self.max_telemetry_age_s)] = np.nan
@@ -262,6 +382,8 @@ class SitlVirtualCamera:
     def tick(self, t: float | None = None) -> list[CameraFrame]:
         """Expose one frame for every vehicle at ``t`` and deliver it (after ``latency_s``)."""
         t = time.time() if t is None else t
+        if self.recorder is not None:
+            self.recorder.maybe_flush()
         frames = self.frames_at(t)
         if not frames:
             return frames
@@ -300,11 +422,52 @@ class SitlVirtualCamera:
             await asyncio.sleep(delay)
 
     def seen(self, now: float | None = None) -> int:
+        """Vehicles with a fresh estimate (GLOBAL_POSITION_INT)."""
         now = time.time() if now is None else now
         return int(np.sum(now - self._t_pos <= self.max_telemetry_age_s))
 
+    def seen_truth(self, now: float | None = None) -> int:
+        now = time.time() if now is None else now
+        return 0 if self.truth is None else int(np.sum(self.truth.seen(now, self.max_telemetry_age_s)))
+
+    def offsets(self, now: float | None = None) -> np.ndarray:
+        """|estimate - truth| (m) at ``now`` of every vehicle with both fresh (NaN otherwise)."""
+        now = time.time() if now is None else now
+        if self.truth is None or self.reference is None:
+            return np.full(self.formation.n, np.nan)
+        est, p_est = extrapolate(self._pos, self._vel, self._t_pos, now, self.max_telemetry_age_s,
+                                 self.max_extrapolation_s)
+        tru, _, p_tru = self.truth.table.state_at(now, self.reference, self.max_telemetry_age_s,
+                                                  self.max_extrapolation_s)
+        return np.where(p_est & p_tru, np.linalg.norm(est - tru, axis=1), np.nan)
+
+    def truth_problem(self, now: float | None = None) -> str | None:
+        """One line naming the truth ports that stayed silent ``NO_TRUTH_AFTER_S`` after start."""
+        now = time.time() if now is None else now
+        if self.truth is None or not np.isfinite(self._started) or now - self._started < NO_TRUTH_AFTER_S:
+            return None
+        silent = [(self.formation.ids[k], p) for k, p in enumerate(self.truth.ports)
+                  if p is not None and self.truth.table.count[k] == 0]
+        if not silent:
+            return None
+        effect = ", no bearings for them" if self.positions == "truth" else ""
+        return (f"NO TRUTH (HIL_STATE_QUATERNION) after {NO_TRUTH_AFTER_S:g} s from {len(silent)}/"
+                f"{self.formation.n} vehicles (agents {', '.join(str(a) for a, _ in silent)}) on "
+                f"{self.truth.host}:{port_ranges([p for _, p in silent])}{effect}")
+
 
 # ---------------------------------------------------------------- CLI: offboard camera
+
+def port_ranges(ports) -> str:
+    """'19418-19420,19430' for sorted runs of consecutive ports."""
+    runs: list[list[int]] = []
+    for p in sorted(ports):
+        if runs and p == runs[-1][1] + 1:
+            runs[-1][1] = p
+        else:
+            runs.append([p, p])
+    return ",".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)
+
 
 def _pairs(text: str) -> dict:
     out = {}
@@ -345,6 +508,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--request-rate", type=float, default=None,
                    help="ask every vehicle for GLOBAL_POSITION_INT and ATTITUDE_QUATERNION at this rate, Hz "
                         "(default: the camera rate; 0: do not ask, use PX4's GCS-link defaults of 5 and 10 Hz)")
+    p.add_argument("--positions", choices=POSITION_SOURCES, default="truth",
+                   help="bearings from SIH ground truth (HIL_STATE_QUATERNION on the truth ports; default) "
+                        "or PX4's estimate (GLOBAL_POSITION_INT on the GCS link)")
+    p.add_argument("--truth-port", type=int, default=None,
+                   help="SIH display-link base port: sysid s on truth-port + s - 1 (default 19410 + port offset)")
+    p.add_argument("--truth-host", default="127.0.0.1", help="address to bind the truth ports on (default 127.0.0.1)")
+    p.add_argument("--record", default=None, metavar="PATH",
+                   help="CSV of every estimate and truth position sample (reference in PATH.json)")
     p.add_argument("--seed", type=int, default=None, help="noise seed")
     p.add_argument("--stats-every", type=float, default=5.0, help="status line period, s (0: never)")
 
@@ -364,16 +535,29 @@ def run(args: argparse.Namespace) -> int:
         camera = SitlVirtualCamera(formation, params, gcs_host=args.gcs_host, gcs_port=args.gcs_port,
                                    port_offset=args.port_offset, send_host=args.send_host,
                                    sysid_map=sysid_map, reference=ref, request_rate_hz=request if request > 0 else None,
-                                   rng=args.seed)
+                                   rng=args.seed, positions=args.positions, truth=args.record is not None or None,
+                                   truth_host=args.truth_host, truth_port=args.truth_port)
     except (FormationError, ValueError) as exc:
         print(f"offboard camera: {exc}", file=sys.stderr)
         return 2
     try:
+        if args.record:
+            camera.recorder = SampleRecorder(args.record)
+    except OSError as exc:
+        print(f"offboard camera: --record: cannot write {args.record}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    try:
         return asyncio.run(_serve(camera, args.stats_every))
+    except TruthBindError as exc:
+        print(f"offboard camera: {exc.strerror} (another camera or truth reader on it?)", file=sys.stderr)
+        return 1
     except OSError as exc:
         print(f"offboard camera: cannot bind UDP {camera.gcs_host}:{camera.gcs_port}: {exc} "
               f"(is QGroundControl or another camera using it?)", file=sys.stderr)
         return 1
+    finally:
+        if camera.recorder is not None:
+            camera.recorder.close()
 
 
 async def _serve(camera: SitlVirtualCamera, stats_every: float) -> int:
@@ -383,16 +567,37 @@ async def _serve(camera: SitlVirtualCamera, stats_every: float) -> int:
         loop.add_signal_handler(sig, stop.set)
     ports = ", ".join(f"{a}->{camera.send_host}:{p}" for a, p in camera.send_ports.items())
     async with camera:
-        print(f"offboard camera: listening on {camera.gcs_host}:{camera.gcs_port}, "
-              f"{camera.params.rate_hz:g} Hz, sending {ports}", file=sys.stderr, flush=True)
+        truth = ""
+        if camera.truth is not None:
+            truth = f", truth on {camera.truth.host}:{port_ranges(camera.truth.bound_ports().values())}"
+        print(f"offboard camera: listening on {camera.gcs_host}:{camera.gcs_port}{truth}, "
+              f"{camera.params.rate_hz:g} Hz, bearings from {camera.positions}, sending {ports}",
+              file=sys.stderr, flush=True)
         async with asyncio.TaskGroup() as tg:
             if stats_every > 0:
                 tg.create_task(_report(camera, stats_every, stop))
+            if camera.truth is not None:
+                tg.create_task(_watch_truth(camera, stop))
             await stop.wait()
     s = camera.stats
+    rec = camera.recorder
+    recorded = (f"; recorded {rec.total} rows (estimate {rec.counts['estimate']}, truth {rec.counts['truth']}) "
+                f"to {rec.path}" if rec is not None else "")
+    truth = f", {s['truth_samples']} truth samples, {s['truth_bad_data']} bad truth datagrams" if camera.truth is not None else ""
     print(f"offboard camera: stopped; {s['frames']} frames, {s['bearings']} bearings, "
-          f"{s['bad_data']} bad datagrams", file=sys.stderr, flush=True)
+          f"{s['positions']} estimates, {s['bad_data']} bad datagrams{truth}{recorded}", file=sys.stderr, flush=True)
     return 0
+
+
+async def _watch_truth(camera: SitlVirtualCamera, stop: asyncio.Event) -> None:
+    """Say once, NO_TRUTH_AFTER_S after start, which truth ports stayed silent."""
+    try:
+        await asyncio.wait_for(stop.wait(), NO_TRUTH_AFTER_S + 0.05)
+    except asyncio.TimeoutError:
+        problem = camera.truth_problem()
+        if problem:
+            print(f"offboard camera: {problem} (PX4 SIH not running, other instance indices, or wrong "
+                  f"--truth-port / --sysid-map? SIH instance i sends to 19410+i)", file=sys.stderr, flush=True)
 
 
 async def _report(camera: SitlVirtualCamera, every: float, stop: asyncio.Event) -> None:
@@ -404,8 +609,18 @@ async def _report(camera: SitlVirtualCamera, every: float, stop: asyncio.Event) 
             pass
         s = camera.stats
         frames = s["frames"] - last["frames"]
-        print(f"offboard camera: {camera.seen()}/{camera.formation.n} vehicles seen, "
+        n = camera.formation.n
+        truth = problem = ""
+        if camera.truth is not None:
+            off = camera.offsets()
+            worst = f", estimate-truth max {np.nanmax(off):.2f} m" if np.isfinite(off).any() else ""
+            truth = (f", truth {camera.seen_truth()}/{n} ({(s['truth_samples'] - last['truth_samples']) / every:.0f}/s, "
+                     f"bad {s['truth_bad_data']}){worst}")
+            problem = camera.truth_problem()
+            problem = f"; {problem}" if problem else ""
+        print(f"offboard camera: bearings from {camera.positions}; estimate {camera.seen()}/{n} "
+              f"({(s['positions'] - last['positions']) / every:.0f}/s){truth}, "
               f"{frames / every:.1f} frames/s, {(s['bearings'] - last['bearings']) / max(frames, 1):.1f} "
-              f"bearings/frame, bad data {s['bad_data']}, unknown sysid {s['unknown_sysid']}",
+              f"bearings/frame, bad data {s['bad_data']}, unknown sysid {s['unknown_sysid']}{problem}",
               file=sys.stderr, flush=True)
         last = Counter(s)
