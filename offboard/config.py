@@ -37,6 +37,7 @@ DAEMON_GAINS: dict[str, dict[str, Any]] = {
                          "observer_arg_limit": 3.0, "observer_max_substep": 0.02},
     "bearing_pd": {"kp": 1.0, "kd": 1.5, "gdot_tau": 0.3},
     "bearing_plain": {"k": 3.0, "kv": 2.0},
+    "ndo_px4": {},
 }
 
 
@@ -66,8 +67,10 @@ class ControlConfig:
     def controller_gains(self, limits: Limits) -> dict:
         """Daemon defaults, overridden by the config, plus the protection limits from ``limits``."""
         out = dict(DAEMON_GAINS[self.law])
-        if self.law in ("ndo_backstepping", "bearing_plain"):
+        if self.law in ("ndo_backstepping", "bearing_plain", "ndo_px4"):
             out.update(max_speed=limits.max_speed, max_accel=limits.max_accel)
+        if self.law == "ndo_px4":
+            out["mode"] = self.setpoint
         else:
             out.update(max_accel=limits.max_accel)
         out.update(self.gains)

@@ -10,15 +10,17 @@ from .backstepping import NDOBacksteppingController, bearing_term
 from .bearing_based import BearingBasedReference
 from .edges import EdgeSet
 from .filters import ButterworthFilter, DirtyDerivative, saturate_norm
-from .gains import BacksteppingGains, BearingBasedGains, PDGains, PlainGains, gains_from_dict
+from .gains import BacksteppingGains, BearingBasedGains, PDGains, PlainGains, PX4LawGains, gains_from_dict
 from .observer import NonlinearDisturbanceObserver, sinh_limited
 from .pd import BearingOnlyPD
 from .plain import BearingPlain
+from .px4_law import PX4NDOController
 
 LAWS = {
     "ndo_backstepping": (NDOBacksteppingController, BacksteppingGains),
     "bearing_pd": (BearingOnlyPD, PDGains),
     "bearing_plain": (BearingPlain, PlainGains),
+    "ndo_px4": (PX4NDOController, PX4LawGains),
     # Not bearing-only (needs relative positions and velocities): a reference for the simulator.
     "bearing_based_reference": (BearingBasedReference, BearingBasedGains),
 }
@@ -33,7 +35,7 @@ def make_controller(law: str, edges: EdgeSet, gains_dict: dict | None = None, ba
 
 
 __all__ = [
-    "LAWS", "make_controller", "EdgeSet", "NDOBacksteppingController", "BearingOnlyPD", "BearingPlain", "PlainGains", "BearingBasedReference",
+    "LAWS", "make_controller", "EdgeSet", "NDOBacksteppingController", "BearingOnlyPD", "BearingPlain", "PlainGains", "PX4NDOController", "PX4LawGains", "BearingBasedReference",
     "BacksteppingGains", "PDGains", "BearingBasedGains", "gains_from_dict", "bearing_term",
     "ButterworthFilter", "DirtyDerivative", "saturate_norm", "NonlinearDisturbanceObserver", "sinh_limited",
 ]

@@ -113,6 +113,47 @@ class PlainGains:
         _check(self, "max_accel", positive=True, optional=True)
 
 
+PX4_LAW_MODES = ("velocity", "acceleration")
+
+
+@dataclass(frozen=True)
+class PX4LawGains:
+    """The PX4 law (offboard/control/px4_law.py). tau_loop: PX4's velocity loop as a first-order
+    lag, identified on SIH (docs/simulator.md); k2 = 1 / tau_loop makes the velocity setpoint a
+    lead on v_des. ki: bearing-integral gain (integral time k1 / ki s); d_max bounds it (m/s).
+    ``mode`` is set from ``control.setpoint`` by the daemon."""
+
+    k1: float = 3.0
+    ki: float = 0.6
+    d_max: float = 1.0
+    k2: float = 2.0
+    tau_loop: float = 0.5
+    vdes_tau: float = 0.3
+    use_observer: bool = True
+    r: float = 2.0
+    m1: float = 1.0
+    m2: float = 1.0
+    m3: float = 1.0
+    m4: float = 1.0
+    observer_arg_limit: float | None = 3.0
+    observer_max_substep: float = 0.02
+    mode: str = "velocity"
+    max_speed: float | None = None
+    max_accel: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("k1", "k2", "tau_loop", "vdes_tau", "r", "d_max", "observer_max_substep"):
+            _check(self, name, positive=True)
+        for name in ("ki", "m1", "m2", "m3", "m4"):
+            _check(self, name, nonneg=True)
+        for name in ("max_speed", "max_accel", "observer_arg_limit"):
+            _check(self, name, positive=True, optional=True)
+        if not isinstance(self.use_observer, bool):
+            raise ValueError(f"PX4LawGains.use_observer: must be true or false, got {self.use_observer!r}")
+        if self.mode not in PX4_LAW_MODES:
+            raise ValueError(f"PX4LawGains.mode: must be one of {PX4_LAW_MODES}, got {self.mode!r}")
+
+
 @dataclass(frozen=True)
 class BearingBasedGains:
     """Zhao-Zelazo bearing-based double-integrator law (needs relative positions)."""

@@ -1,0 +1,102 @@
+"""The paper's NDO backstepping law redesigned for the vehicle PX4 is (law ``ndo_px4``; docs/algorithm.md,
+"The PX4 law"). Two disturbances act on a follower flown by PX4:
+
+1. PX4's velocity loop does not deliver the commanded acceleration: modelled as
+   v' = (v_sp - v) / tau_loop + E (velocity mode) or v' = u + E (acceleration mode; E holds SIH's
+   drag), with E estimated from the *reported* velocity by the paper's sinh observer (eq. 6).
+2. The vehicle flies its estimate: its true velocity differs from the reported one by a slowly
+   varying bias that only the bearings reveal. A bearing-integral estimate d_hat (the observer's
+   integral action on the bearing error) is added to the virtual velocity:
+
+    b       = sum_j P_gij (g_ij - g*_ij)                   (bearing term, as eq. 16)
+    d_hat' = ki b            |d_hat| <= d_max, frozen while an agent has fewer than 2 valid edges
+    v_des   = v0 + k1 b + d_hat                           (virtual velocity with integral action)
+    u       = k2 (v_des - v) + v_des' - E_hat             (eq. 21 without the cross term)
+    velocity mode:      v_sp = v + tau_loop u             (inverse of the loop model: lag compensation)
+    acceleration mode:  a_sp = u
+
+v_des' is a dirty derivative (``vdes_tau``) of v_des. With k2 tau_loop = 1 the velocity setpoint is
+v_des + tau_loop (v_des' - E_hat): a lead on the virtual velocity, corrected by the observer.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .backstepping import _Base, bearing_term
+from .edges import EdgeSet
+from .filters import DirtyDerivative, saturate_norm
+from .gains import PX4LawGains
+from .observer import NonlinearDisturbanceObserver
+
+
+class PX4NDOController(_Base):
+    """After ``step``: ``velocity_command`` (the velocity setpoint), ``u``, ``v_des``, ``d_hat``,
+    ``E_hat`` (..., na, d); ``n_valid`` (..., na)."""
+
+    def __init__(self, edges: EdgeSet, gains: PX4LawGains = PX4LawGains(), batch_shape: tuple = ()):
+        super().__init__(edges, gains, batch_shape)
+        gn = gains
+        self.observer = NonlinearDisturbanceObserver(gn.r, gn.m1, gn.m2, gn.m3, gn.m4, self.shape,
+                                                     gn.observer_arg_limit, gn.observer_max_substep, "zoh")
+        self.differentiator = DirtyDerivative(gn.vdes_tau, self.shape)
+        self.reset()
+
+    def reset(self, v: np.ndarray | None = None) -> None:
+        """Observer from v (or the first measured v), d_hat kept: the drift outlives a hold."""
+        self.observer.reset(None if v is None else self._agent_array(v, "v"))
+        self.differentiator.reset()
+        z = np.zeros(self.shape)
+        if not hasattr(self, "d_hat"):
+            self.d_hat = z
+        self.velocity_command = self.u = self.v_des = self.vdes_dot = z
+        self.E_hat = self.observer.E_hat
+        self._last_sp: np.ndarray | None = None
+        self.saturated = np.zeros(self.shape[:-1], bool)
+        self.n_valid = np.zeros(self.shape[:-1], int)
+
+    def forget_disturbance(self) -> None:
+        self.d_hat = np.zeros(self.shape)
+
+    def rate_problems(self, dt: float) -> list[str]:
+        out = []
+        if self.gains.vdes_tau < dt:
+            out.append(f"vdes_tau = {self.gains.vdes_tau:g} s is shorter than dt = {dt:g} s: the derivative rings")
+        return out
+
+    def step(self, dt: float, g, valid, v, v0, v0_dot=None) -> np.ndarray:
+        """Bearings and the reported velocity at t -> acceleration u; ``velocity_command`` is the
+        velocity-mode setpoint."""
+        if not dt > 0:
+            raise ValueError(f"dt: must be > 0, got {dt!r}")
+        gn = self.gains
+        g, ok = self._bearings(g, valid)
+        v = self._agent_array(v, "v")
+        v = np.where(np.isfinite(v), v, 0.0)
+        v0 = self._agent_array(v0, "v0")
+        b = bearing_term(self.edges, g, ok)
+        n_valid = self.edges.degree(ok)
+        enough = (n_valid >= 2)[..., None]
+        d_hat = np.where(enough, self.d_hat + dt * gn.ki * b, self.d_hat)
+        self.d_hat, _ = saturate_norm(d_hat, gn.d_max)
+        v_des, _ = saturate_norm(v0 + gn.k1 * b + self.d_hat, gn.max_speed)
+        vdes_dot = self.differentiator.step(dt, v_des)
+
+        if not self.observer.initialised:
+            self.observer.reset(v)
+        # the model acceleration of the previous period (what the observer compares against)
+        if self._last_sp is not None:
+            model_u = (self._last_sp - v) / gn.tau_loop if gn.mode == "velocity" else self._last_sp
+            self.observer.step(dt, v, model_u)
+        E_hat = self.observer.E_hat if gn.use_observer else np.zeros(self.shape)
+        E_hat = np.where(np.isfinite(E_hat), E_hat, 0.0)
+        u, self.saturated = saturate_norm(gn.k2 * (v_des - v) + vdes_dot - E_hat, gn.max_accel)
+        if gn.mode == "velocity":
+            sp, _ = saturate_norm(v + gn.tau_loop * u, gn.max_speed)
+        else:
+            sp = u
+        self._last_sp = sp
+        self.velocity_command = sp if gn.mode == "velocity" else v_des
+        self.u, self.v_des, self.vdes_dot, self.E_hat = u, v_des, vdes_dot, E_hat
+        self.n_valid = n_valid
+        return u
