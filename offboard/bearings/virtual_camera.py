@@ -602,25 +602,29 @@ async def _watch_truth(camera: SitlVirtualCamera, stop: asyncio.Event) -> None:
 
 async def _report(camera: SitlVirtualCamera, every: float, stop: asyncio.Event) -> None:
     last = Counter(camera.stats)
+    loop = asyncio.get_running_loop()
+    t_last = loop.time()
     while not stop.is_set():
         try:
             await asyncio.wait_for(stop.wait(), every)
         except asyncio.TimeoutError:
             pass
         s = camera.stats
+        dt = max(loop.time() - t_last, 1e-3)  # the last interval (at stop) may be short
+        t_last = loop.time()
         frames = s["frames"] - last["frames"]
         n = camera.formation.n
         truth = problem = ""
         if camera.truth is not None:
             off = camera.offsets()
             worst = f", estimate-truth max {np.nanmax(off):.2f} m" if np.isfinite(off).any() else ""
-            truth = (f", truth {camera.seen_truth()}/{n} ({(s['truth_samples'] - last['truth_samples']) / every:.0f}/s, "
+            truth = (f", truth {camera.seen_truth()}/{n} ({(s['truth_samples'] - last['truth_samples']) / dt:.0f}/s, "
                      f"bad {s['truth_bad_data']}){worst}")
             problem = camera.truth_problem()
             problem = f"; {problem}" if problem else ""
         print(f"offboard camera: bearings from {camera.positions}; estimate {camera.seen()}/{n} "
-              f"({(s['positions'] - last['positions']) / every:.0f}/s){truth}, "
-              f"{frames / every:.1f} frames/s, {(s['bearings'] - last['bearings']) / max(frames, 1):.1f} "
+              f"({(s['positions'] - last['positions']) / dt:.0f}/s){truth}, "
+              f"{frames / dt:.1f} frames/s, {(s['bearings'] - last['bearings']) / max(frames, 1):.1f} "
               f"bearings/frame, bad data {s['bad_data']}, unknown sysid {s['unknown_sysid']}{problem}",
               file=sys.stderr, flush=True)
         last = Counter(s)
