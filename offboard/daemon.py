@@ -133,7 +133,7 @@ class Daemon:
         """Autopilot HEARTBEAT age -> ``link_up`` event (cleared when older than link_loss_s)."""
         limit = self.cfg.timeouts.link_loss_s
         while True:
-            age = self.vehicle.state.heartbeat_age()
+            age = self.vehicle.state.link_age()
             if age <= limit:
                 self.link_up.set()
             else:
@@ -230,7 +230,7 @@ class Daemon:
 
     async def _until_link_down(self) -> None:
         limit = self.cfg.timeouts.link_loss_s
-        while not (self.vehicle.state.heartbeat_age() > limit):
+        while not (self.vehicle.state.link_age() > limit):
             await asyncio.sleep(0.1)
 
     async def _handshake(self) -> str:
@@ -263,7 +263,7 @@ class Daemon:
         if stop in done:
             return "stop"
         if down in done:
-            self.transition(Mode.LINK_LOST, f"no HEARTBEAT for {self.vehicle.state.heartbeat_age():.1f} s during "
+            self.transition(Mode.LINK_LOST, f"no HEARTBEAT or telemetry for {self.vehicle.state.link_age():.1f} s during "
                                             f"the handshake (> {self.cfg.timeouts.link_loss_s:g} s)")
             return "link_lost"
         exc = hs.exception() if hs in done else TimeoutError(f"not done within {self.cfg.timeouts.handshake_s:g} s")
@@ -370,7 +370,7 @@ class Daemon:
                     self.stop.set()
                     return "stop"
                 st = self.vehicle.state
-                self._note(self.sup.link(now, st.heartbeat_age(now)))
+                self._note(self.sup.link(now, st.link_age(now)))
                 if self.sup.mode == Mode.LINK_LOST:
                     self._log_row(now, tm, None, None, None)
                     return "link_lost"
@@ -537,7 +537,7 @@ class Daemon:
             self.transition(Mode.STOPPED, "not armed: nothing to do" if v is None or not v.state.armed
                             else "vehicle under external control: no action")
             return
-        if not v.state.heartbeat_age() <= self.cfg.timeouts.link_loss_s:
+        if not v.state.link_age() <= self.cfg.timeouts.link_loss_s:
             self.transition(Mode.STOPPED, "link lost: the vehicle's own failsafe decides")
             return
         action = self.cfg.on_stop

@@ -248,7 +248,7 @@ class Supervisor:
         if self.mode in (Mode.CONNECTING, Mode.LINK_LOST, Mode.STOPPING, Mode.STOPPED):
             return None
         if not (heartbeat_age <= self.link_loss_s):  # also catches NaN
-            return self.to(now, Mode.LINK_LOST, f"no HEARTBEAT for {heartbeat_age:.1f} s (> {self.link_loss_s:g} s)")
+            return self.to(now, Mode.LINK_LOST, f"no HEARTBEAT or telemetry for {heartbeat_age:.1f} s (> {self.link_loss_s:g} s)")
         return None
 
     def bearings(self, now: float, n_valid: int, needed: bool = True) -> Transition | None:

@@ -201,7 +201,7 @@ def test_cli_camera_serves_bearings_and_stops_on_sigterm(port_plan):
     proc = subprocess.Popen([sys.executable, "-m", "offboard.cli", "camera", "--formation",
                              "configs/formations/pentagon.yaml", "--port-offset", str(port_plan.offset),
                              "--gcs-host", "127.0.0.1", "--noise-deg", "0", "--frame", "ned", "--rate", "40",
-                             "--stats-every", "0"], stderr=subprocess.PIPE, text=True)
+                             "--stats-every", "0", "--positions", "estimate"], stderr=subprocess.PIPE, text=True)
     try:
         assert "listening on 127.0.0.1:%d" % port_plan.gcs() in proc.stderr.readline()
         veh = Vehicles(port_plan, f.n)

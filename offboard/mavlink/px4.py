@@ -115,6 +115,7 @@ class VehicleState:
     system_status: int = 0
     heartbeat_time: float = float("nan")
     heartbeats: int = 0
+    rx_time: float = float("nan")  # last message of any kind from the autopilot
     position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # LOCAL_NED, m
     velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # LOCAL_NED, m/s
     position_time: float = float("nan")
@@ -141,9 +142,18 @@ class VehicleState:
     def heartbeat_age(self, now: float | None = None) -> float:
         return (time.time() if now is None else now) - self.heartbeat_time
 
+    def link_age(self, now: float | None = None) -> float:
+        """Seconds since the autopilot last sent anything (link receive health). Not the HEARTBEAT
+        alone: a lockstep SITL slowed by a loaded machine sends its 1 Hz HEARTBEAT in *its* time,
+        seconds apart in wall time, while its telemetry streams keep coming."""
+        last = self.rx_time if self.rx_time == self.rx_time else self.heartbeat_time
+        return (time.time() if now is None else now) - last
+
     def update(self, msg) -> None:
         name = msg.get_type()
         t = rx_time(msg)
+        if t == t:
+            self.rx_time = t if not self.rx_time > t else self.rx_time
         if name == "HEARTBEAT":
             self.custom_mode, self.base_mode = msg.custom_mode, msg.base_mode
             self.mode = mode_name(msg.custom_mode)
