@@ -50,7 +50,8 @@ def grid_formation(n: int):
 def port_plan(n: int, offset: int):
     from sim_bridge.server import CustomPortPlan
     return CustomPortPlan(offset, vehicle_base=20000, client_base=20000 + n + 10, gcs_vehicle_base=20000 + 2 * n + 20,
-                          gcs_port=20000 + 3 * n + 30, camera_base=20000 + 3 * n + 40)
+                          gcs_port=20000 + 3 * n + 30, camera_base=20000 + 3 * n + 40,
+                          truth_base=20000 + 4 * n + 50)
 
 
 # ------------------------------------------------------------------ child: the simulator
@@ -160,7 +161,7 @@ def trial(n: int, seconds: float, camera: bool, pin: bool) -> dict:
 
 # ------------------------------------------------------------------ lockstep: CPU per sim second
 
-async def lockstep(n: int, sim_seconds: float, camera: bool, drain: bool = False) -> dict:
+async def lockstep(n: int, sim_seconds: float, camera: bool, drain: bool = False, truth_link: bool = True) -> dict:
     """CPU time one process needs per sim second, independent of other load on the machine: the
     simulator's clock task is replaced by stepping it here, with real UDP in and out. Every 5th step
     (50 Hz of sim time) each vehicle gets one setpoint datagram; the loop then delivers them before
@@ -175,12 +176,13 @@ async def lockstep(n: int, sim_seconds: float, camera: bool, drain: bool = False
     for attempt in range(40):
         offset = 37 * attempt
         pp = port_plan(n, offset)
-        ports = [p(k) for p in (pp.vehicle_offboard, pp.client_offboard, pp.vehicle_gcs) for k in range(n)]
+        ports = [p(k) for p in (pp.vehicle_offboard, pp.client_offboard, pp.vehicle_gcs, pp.truth) for k in range(n)]
         if all(udp_port_free(p) for p in ports + [pp.gcs()]):
             break
     loop = asyncio.get_running_loop()
     sinks = []
-    for port in [pp.client_offboard(k) for k in range(n)] + [pp.gcs()]:  # telemetry lands here
+    truth_ports = [pp.truth(k) for k in range(n)] if truth_link else []
+    for port in [pp.client_offboard(k) for k in range(n)] + [pp.gcs()] + truth_ports:  # telemetry lands here
         if drain:  # read (and discard) by this process's event loop: the clients' cost counts too
             tr, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, local_addr=("127.0.0.1", port))
         else:  # never read: the kernel drops what overflows the small buffer; no client cost here
@@ -196,7 +198,7 @@ async def lockstep(n: int, sim_seconds: float, camera: bool, drain: bool = False
                 .pack(enc) for k in range(n)] for vx in (0.3, 0.31)]
     cmds = [enc.command_long_encode(k + 1, 1, c, 0, 1, p2, 0, 0, 0, 0, 0).pack(enc)
             for c, p2 in ((176, 6), (400, 0)) for k in range(n)]
-    sim = SimBridge(f, None, pp, speed=1.0, camera=camera)
+    sim = SimBridge(f, None, pp, speed=1.0, camera=camera, truth_link=truth_link)
     await sim.start()
     sim._task.cancel()  # we drive the clock
     steps_per_sp = max(1, round(250 / 50))
@@ -254,6 +256,7 @@ def main() -> int:
     ap.add_argument("--counts", default="50,100,150,200,250")
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--camera", action="store_true")
+    ap.add_argument("--no-truth-link", action="store_true", help="lockstep: without the SIH display link (25 Hz truth)")
     ap.add_argument("--pin", action="store_true", help="pin the simulator to one core and the load to the others "
                     "(only meaningful on an otherwise idle machine; the simulator is single-threaded anyway)")
     ap.add_argument("--serve", type=int, help=argparse.SUPPRESS)
@@ -286,10 +289,11 @@ def main() -> int:
     best = 0
     print(f"sim_bridge capacity (CPU per sim second, lockstep): 250 Hz physics, default telemetry on both links, "
           f"50 Hz setpoints per vehicle over UDP, all in OFFBOARD, camera {'on' if a.camera else 'off'}, "
-          f"telemetry {'drained in-process' if a.drain else 'not read'}")
+          f"telemetry {'drained in-process' if a.drain else 'not read'}, "
+          f"truth link {'off' if a.no_truth_link else 'on'}")
     print(f"{'N':>5} {'core/s':>7} {'offboard':>8} {'tx msg/s':>9} {'rx sp/s':>8}  fits one core (<= 0.9)")
     for n in counts:
-        r = asyncio.run(lockstep(n, a.seconds, a.camera, a.drain))
+        r = asyncio.run(lockstep(n, a.seconds, a.camera, a.drain, not a.no_truth_link))
         ok = r["core_per_s"] <= 0.9 and r["offboard"] == n
         print(f"{n:>5} {r['core_per_s']:>7.3f} {r['offboard']:>8} {r['messages_per_s']:>9.0f} "
               f"{r['setpoints_per_s']:>8.0f}  {'yes' if ok else 'NO'}", flush=True)

@@ -11,6 +11,7 @@ OFFBOARD_CLIENT_BASE = 14540  # vehicle sends to 14540+k; the daemon listens her
 GCS_VEHICLE_BASE = 18570  # vehicle binds 18570+k
 GCS_PORT = 14550  # every vehicle sends its GCS link here
 CAMERA_BASE = 15540  # simulated camera of vehicle k sends bearings to 15540+k
+TRUTH_BASE = 19410  # SIH display link: vehicle k sends its truth (HIL_STATE_QUATERNION) to 19410+k
 
 
 @dataclass(frozen=True)
@@ -32,10 +33,14 @@ class PortPlan:
     def camera(self, k: int) -> int:
         return CAMERA_BASE + self.offset + k
 
+    def truth(self, k: int) -> int:
+        return TRUTH_BASE + self.offset + k
+
     def all_ports(self, n: int) -> list[int]:
         out = [self.gcs()]
         for k in range(n):
-            out += [self.vehicle_offboard(k), self.client_offboard(k), self.vehicle_gcs(k), self.camera(k)]
+            out += [self.vehicle_offboard(k), self.client_offboard(k), self.vehicle_gcs(k), self.camera(k),
+                    self.truth(k)]
         return out
 
 

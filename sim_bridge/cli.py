@@ -21,6 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-estimate-error", action="store_true", help="telemetry reports the truth")
     p.add_argument("--no-delay", action="store_true", help="setpoints reach the physics at once")
     p.add_argument("--no-camera", action="store_true", help="do not send simulated bearing datagrams")
+    p.add_argument("--no-truth-link", action="store_true",
+                   help="do not send the SIH display link (HIL_STATE_QUATERNION of the truth, 25 Hz, to 19410+k+offset)")
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
     p.add_argument("--physics-hz", type=float, default=250.0, help="fixed physics step rate (default 250)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the estimate/camera noise")
@@ -31,10 +33,11 @@ def port_table(sim) -> str:
     pp = sim.port_plan
     ids = sim.formation.ids
     rows = [f"{'k':>3} {'agent':>5} {'sysid':>5} {'offboard bind':>13} {'-> client':>9} "
-            f"{'gcs bind':>8} {'-> gcs':>6} {'camera ->':>9}"]
+            f"{'gcs bind':>8} {'-> gcs':>6} {'camera ->':>9} {'truth ->':>8}"]
     for k in range(sim.n):
         rows.append(f"{k:>3} {ids[k]:>5} {k + 1:>5} {pp.vehicle_offboard(k):>13} {pp.client_offboard(k):>9} "
-                    f"{pp.vehicle_gcs(k):>8} {pp.gcs():>6} {pp.camera(k):>9}")
+                    f"{pp.vehicle_gcs(k):>8} {pp.gcs():>6} {pp.camera(k):>9} "
+                    f"{pp.truth(k) if sim.want_truth_link else '-':>8}")
     return "\n".join(rows)
 
 
@@ -51,7 +54,8 @@ async def _main(args) -> int:
         world = WorldConfig.default(formation, formation.n)
     sim = SimBridge(formation, world, PortPlan(args.port_offset), speed=args.speed,
                     estimate_error=not args.no_estimate_error, delay=not args.no_delay,
-                    camera=not args.no_camera, physics_hz=args.physics_hz, seed=args.seed)
+                    camera=not args.no_camera, physics_hz=args.physics_hz, seed=args.seed,
+                    truth_link=not args.no_truth_link)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -1,7 +1,8 @@
 """The simulator process: N PX4-like vehicles behind real MAVLink 2 UDP links, one asyncio loop.
 
 Per vehicle k two links, as PX4 SITL: offboard (binds PortPlan.vehicle_offboard(k), sends to
-client_offboard(k)) and GCS (binds vehicle_gcs(k), sends to gcs()). Each link answers the peer that
+client_offboard(k)) and GCS (binds vehicle_gcs(k), sends to gcs()); and, as PX4 SIH, the display
+link (TruthLink): HIL_STATE_QUATERNION of the truth at 25 Hz to truth(k), unasked. Each link answers the peer that
 last sent it a valid MAVLink frame, and falls back to the default remote after ``peer_timeout_s``
 of silence (PX4 locks onto its first sender for ever; this simulator recovers).
 
@@ -75,6 +76,7 @@ class CustomPortPlan(PortPlan):
     gcs_vehicle_base: int = 28000
     gcs_port: int = 32000
     camera_base: int = 36000
+    truth_base: int = 40000
 
     def vehicle_offboard(self, k: int) -> int:
         return self.vehicle_base + self.offset + k
@@ -90,6 +92,9 @@ class CustomPortPlan(PortPlan):
 
     def camera(self, k: int) -> int:
         return self.camera_base + self.offset + k
+
+    def truth(self, k: int) -> int:
+        return self.truth_base + self.offset + k
 
 
 class Link(asyncio.DatagramProtocol):
@@ -224,6 +229,56 @@ class Link(asyncio.DatagramProtocol):
             self.batch.clear()
 
 
+class TruthLink:
+    """PX4 SIH's display link: every vehicle sends HIL_STATE_QUATERNION of its truth (physics state)
+    at ``rate_hz`` sim time, unasked, from a UDP socket of its own connected to ``ports[k]``, header
+    sysid k+1 compid 1, time_usec 0 (as SIH). Plain non-blocking sockets, never read: a refused send
+    (ICMP port unreachable from a previous one) or a full buffer is counted in
+    ``counters[k]["truth_send_errors"]``, never raised or logged."""
+
+    def __init__(self, host: str, ports: list[int], rate_hz: float = 25.0):
+        self.n = len(ports)
+        self.interval = 1.0 / rate_hz
+        self.next_t = 0.0
+        self.seq = np.zeros(self.n, dtype=np.int64)
+        self.ks = np.arange(self.n)
+        self.sent = 0  # frames handed to the kernel, all vehicles
+        self.socks: list[socket.socket] = []
+        try:
+            for port in ports:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self.socks.append(s)
+                s.setblocking(False)
+                s.bind((host, 0))
+                s.connect((host, port))
+        except (OSError, OverflowError) as exc:
+            self.close()
+            raise OSError(f"sim_bridge: truth link to {host}:{port}: {exc}") from None
+
+    def send(self, t: float, snap: tm.Snapshot, counters: list[Counter]) -> None:
+        self.next_t += self.interval
+        if self.next_t <= t:  # fell behind: no burst
+            self.next_t = t + self.interval
+        enc = tm.ENCODERS[tm.HIL_STATE_QUATERNION]
+        rec = tm.fill(tm.HIL_STATE_QUATERNION, enc.payloads(self.n), snap, self.ks, None, None)
+        rec["time_usec"] = 0
+        frames = enc.frames(rec, self.seq, self.ks + 1, AUTOPILOT_COMPONENT)
+        self.seq = (self.seq + 1) & 0xFF
+        ok = 0
+        for k, (sock, f) in enumerate(zip(self.socks, frames)):
+            try:
+                sock.send(f)
+                ok += 1
+            except OSError:
+                counters[k]["truth_send_errors"] += 1
+        self.sent += ok
+
+    def close(self) -> None:
+        for s in self.socks:
+            s.close()
+        self.socks = []
+
+
 class Parts:
     """The numeric parts built from a WorldConfig: Fleet (with the EstimateModel attached),
     DelayLine, Camera, and per-vehicle homes (physics NED and lat/lon/alt)."""
@@ -275,7 +330,7 @@ class SimBridge:
     def __init__(self, formation, world=None, port_plan: PortPlan | None = None, speed: float = 1.0, *,
                  estimate_error: bool = True, delay: bool = True, camera: bool = True,
                  physics_hz: float = 250.0, peer_timeout_s: float = 3.0, host: str = "127.0.0.1",
-                 seed: int = 0):
+                 seed: int = 0, truth_link: bool = True):
         if not (speed > 0 and math.isfinite(speed)):
             raise ValueError(f"speed: must be a positive number, got {speed!r}")
         self.formation = formation
@@ -303,6 +358,8 @@ class SimBridge:
         self.stalls = 0       # times the clock fell > 0.2 s sim behind and was re-based
         self._build(estimate_error, delay, camera, seed)
         self.links: list[list[Link]] = []
+        self.want_truth_link = bool(truth_link)
+        self.truth_link: TruthLink | None = None  # the SIH display link, open while running
         self._task: asyncio.Task | None = None
 
     # ---- construction --------------------------------------------------------------------------
@@ -369,6 +426,13 @@ class SimBridge:
         except OSError as exc:
             self._close_links()
             raise OSError(f"sim_bridge: cannot bind UDP port: {exc}") from None
+        if self.want_truth_link:
+            try:
+                self.truth_link = TruthLink(self.host, [pp.truth(k) for k in range(self.n)])
+            except OSError:
+                self._close_links()
+                raise
+            self.truth_link.next_t = self.t
         self._task = asyncio.create_task(self._physics_loop(), name="sim_bridge physics")
 
     async def stop(self) -> None:
@@ -383,6 +447,9 @@ class SimBridge:
         self.parts.close()
 
     def _close_links(self) -> None:
+        if self.truth_link is not None:
+            self.truth_link.close()
+            self.truth_link = None
         for pair in self.links:
             for ln in pair:
                 if ln.transport is not None:
@@ -471,14 +538,22 @@ class SimBridge:
             self.vehicles[k].on_physics_event(t, what)
         for k in np.nonzero(self.deadlines <= t)[0].tolist():
             self.vehicles[k].tick(t)
+        truth = self.truth_link
+        truth_due = truth is not None and t >= truth.next_t - 1e-9
         if self.steps % self._tele_every:
+            if truth_due:
+                truth.send(t, self.truth_snapshot(), self.counters)
             return
         links, cols = self.schedule.due(t)
+        snap = None
         if len(links) and self.links:
+            snap = self.snapshot()
             if self.fast_telemetry:
-                self._send_telemetry(links, cols, self.snapshot())
+                self._send_telemetry(links, cols, snap)
             else:
-                self._send_telemetry_reference(links, cols, self.snapshot())
+                self._send_telemetry_reference(links, cols, snap)
+        if truth_due:
+            truth.send(t, snap or self.truth_snapshot(), self.counters)
         if self.links:
             for k, datagram in parts.camera_due(t, self.wall_time(t)):
                 self.links[k][OFFBOARD_LINK].transport.sendto(datagram, (self.host, self.port_plan.camera(k)))
@@ -534,6 +609,11 @@ class SimBridge:
     def snapshot(self) -> tm.Snapshot:
         est_pos, est_vel = self.parts.estimator.estimate(self.fleet.pos, self.fleet.vel)
         return tm.Snapshot(self.t, self.fleet, est_pos, est_vel, self.parts.home_ned, self.parts.home_lla)
+
+    def truth_snapshot(self) -> tm.Snapshot:
+        """A Snapshot for truth-only messages (no estimate drawn, so the estimate's noise stream
+        does not depend on the truth link)."""
+        return tm.Snapshot(self.t, self.fleet, None, None, self.parts.home_ned, self.parts.home_lla)
 
     def body_to_ned(self, k: int) -> np.ndarray:
         if self._att_cache is None or self._att_cache[0] != self.steps:

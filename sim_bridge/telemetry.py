@@ -235,7 +235,8 @@ def fill(msg_id: int, rec: np.ndarray, snap: Snapshot, ks: np.ndarray, vehicles,
         rec["yawspeed"] = np.asarray(snap.fleet.yaw_rate, float)[ks]
         rec["lat"], rec["lon"], rec["alt"] = g[:, 0], g[:, 1], g[:, 2]
         rec["vx"], rec["vy"], rec["vz"] = g[:, 4], g[:, 5], g[:, 6]
-        tas = [int(min(65535, math.hypot(*v))) for v in g[:, 4:7].tolist()]  # as send(); stream off by default
+        # as send(): int(min(65535, hypot)); a sqrt of an integer sum truncates as hypot does
+        tas = np.minimum(65535, np.floor(np.sqrt(np.sum(g[:, 4:7].astype(float) ** 2, axis=1))))
         rec["ind_airspeed"] = rec["true_airspeed"] = tas
         a = snap.accel_mg_array[ks]
         rec["xacc"], rec["yacc"], rec["zacc"] = a[:, 0], a[:, 1], a[:, 2]
