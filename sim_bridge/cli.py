@@ -23,10 +23,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-camera", action="store_true", help="do not send simulated bearing datagrams")
     p.add_argument("--no-truth-link", action="store_true",
                    help="do not send the SIH display link (HIL_STATE_QUATERNION of the truth, 25 Hz, to 19410+k+offset)")
+    p.add_argument("--homes", metavar="N,E;N,E;...",
+                   help="vehicles on the ground at these points (metres north, east of the world origin; "
+                        "one per agent in formation order), each home under it; overrides the spawn of "
+                        "--scenario. Write --homes=... when the first value is negative")
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
     p.add_argument("--physics-hz", type=float, default=250.0, help="fixed physics step rate (default 250)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the estimate/camera noise")
     p.add_argument("-v", "--verbose", action="store_true", help="log mode changes and failsafes")
+
+
+def parse_homes(text: str, n: int) -> list[tuple[float, float, float]]:
+    """``"N,E;N,E;..."`` (or N,E,0) -> n ground points (world NED); ValueError naming the problem."""
+    import math
+    items = [x.strip() for x in text.split(";") if x.strip()]
+    if len(items) != n:
+        raise ValueError(f"--homes: {len(items)} points for {n} vehicles")
+    out = []
+    for item in items:
+        try:
+            v = [float(x) for x in item.split(",")]
+        except ValueError:
+            raise ValueError(f"--homes: {item!r} is not N,E") from None
+        if len(v) not in (2, 3) or not all(math.isfinite(x) for x in v) or (len(v) == 3 and v[2] != 0):
+            raise ValueError(f"--homes: {item!r} is not N,E (on the ground)")
+        out.append((v[0], v[1], 0.0))
+    return out
 
 
 def port_table(sim) -> str:
@@ -52,6 +74,10 @@ async def _main(args) -> int:
         world = load_world(args.scenario, formation)
     else:
         world = WorldConfig.default(formation, formation.n)
+    if args.homes:
+        import dataclasses
+        world = dataclasses.replace(world, spawn=tuple(parse_homes(args.homes, formation.n)),
+                                    airborne=(False,) * formation.n)
     sim = SimBridge(formation, world, PortPlan(args.port_offset), speed=args.speed,
                     estimate_error=not args.no_estimate_error, delay=not args.no_delay,
                     camera=not args.no_camera, physics_hz=args.physics_hz, seed=args.seed,

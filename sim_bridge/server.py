@@ -373,6 +373,11 @@ class SimBridge:
         self.params = [ParamTable({"MAV_SYS_ID": k + 1},
                                   on_change=self._param_changed_cb(k)) for k in range(self.n)]
         self._push_limits_to_params()
+        for name, value in getattr(self.world, "params", ()):  # the world's PX4 parameters at start
+            if name in PARAM_TO_LIMIT:
+                self.parts.set_limits(**{PARAM_TO_LIMIT[name]: value})
+            for p in self.params:
+                p.set_local(name, value)
         self.vehicles = [Px4Vehicle(k, self.fleet, self.params[k], self.parts.home_ned[k], self.deadlines,
                                     self._apply_setpoint, airborne=bool(self.parts.airborne[k]), t=0.0,
                                     on_leave_offboard=self._leave_offboard)

@@ -15,7 +15,8 @@ origin: {lat: 47.397742, lon: 8.545594, alt: 488.0}   # PX4 SITL's default home
 spawn:
   airborne: false                         # true: armed and holding at the spawn position; or {id: bool}
   shape: target                           # target | nominal | positions
-  positions: {1: [0, 0, 0], 2: [0, 3, 0]} # shape: positions (in `frame`)
+  positions: {1: [0, 0, 0], 2: [0, 3, 0]} # shape: positions (in `frame`); or a list in formation
+                                          # order, [[4, 0], [4, 4], ...]; [n, e] = on the ground
   frame: ned                              # frame of `positions`: ned | enu
   offset: [0, 0, 0]                       # NED, added to every spawn position
   spacing_m: 2.0                          # ground layout: minimum horizontal spacing
@@ -29,6 +30,7 @@ camera: {rate_hz: 30, noise_deg: 0.5, fov_half_angle_deg: none, range_m: none, d
 wind: {velocity_ned: [0, 0, 0], gust_sigma: 0.0, gust_tau_s: 2.0}
 plant: {model: paper, f: paper, b: cos_plus_identity}  # followers (offboard.sim.plants.build_plant)
 plants: {3: {model: double_integrator}, 4: none}      # per-vehicle override (any agent)
+params: {COM_OBL_RC_ACT: 5}               # PX4 parameters at start, every vehicle (sim_bridge.params)
 ```
 
 ``load_world(path, formation)`` also takes an offline paper scenario file (configs/scenarios/,
@@ -170,6 +172,7 @@ class WorldConfig:
     wind: WindParams = field(default_factory=WindParams)
     plant_specs: tuple = ()                         # per vehicle: plant spec dict or None
     seed: int | None = None
+    params: tuple = ()                              # ((PX4 parameter name, value), ...) at start
     source: str = "<default>"
 
     def __post_init__(self) -> None:
@@ -348,7 +351,7 @@ def load_world(path: str | Path, formation: Formation) -> WorldConfig:
 
 
 TOP_KEYS = {"seed", "origin", "spawn", "limits", "estimate", "delay", "camera", "wind", "plant", "plants",
-            "description", "name"}
+            "params", "description", "name"}
 SPAWN_KEYS = {"airborne", "shape", "positions", "frame", "offset", "spacing_m", "altitude_m", "yaw_deg"}
 
 
@@ -407,6 +410,20 @@ def _params(y: LocatedYaml, fld: str, raw, cls, base):
         raise y.error(f"{fld}.{name}" if name else fld, msg.split(": ", 1)[-1]) from None
 
 
+def _px4_params(y: LocatedYaml, raw) -> tuple:
+    """``params: {NAME: value}`` checked against the simulator's PX4 table (name, range, writable)."""
+    from sim_bridge.params import PX4_PARAMS
+    specs = {p.name: p for p in PX4_PARAMS}
+    out = []
+    for name, v in _mapping(y, "params", raw, specs).items():
+        p = specs[name]
+        if not _is_num(v) or not (p.low <= v <= p.high) or p.read_only:
+            why = "read-only" if p.read_only else f"must be a number in [{p.low:g}, {p.high:g}]"
+            raise y.error(f"params.{name}", f"{why}, got {v!r}")
+        out.append((name, float(v)))
+    return tuple(out)
+
+
 def _per_agent(y: LocatedYaml, fld: str, raw, ids) -> dict:
     raw = _mapping(y, fld, raw)
     for a in raw:
@@ -452,11 +469,27 @@ def _load(path, formation: Formation) -> WorldConfig:
         frame = sp.get("frame", "ned")
         if frame not in ("ned", "enu"):
             raise y.error("spawn.frame", f"must be ned or enu, got {frame!r}")
-        pos = _per_agent(y, "spawn.positions", sp.get("positions"), ids)
-        missing = [a for a in ids if a not in pos]
-        if missing:
-            raise y.error("spawn.positions", f"missing agents {missing}")
-        spawn = np.array([_vec3(y, f"spawn.positions.{a}", pos[a]) for a in ids])
+        raw_pos = sp.get("positions")
+        if isinstance(raw_pos, list):  # one point per agent, in formation order
+            if len(raw_pos) != len(ids):
+                raise y.error("spawn.positions", f"{len(raw_pos)} points for {len(ids)} agents {list(ids)}")
+            names = [f"spawn.positions[{i}]" for i in range(len(ids))]
+            pos = dict(zip(ids, raw_pos))
+        else:
+            pos = _per_agent(y, "spawn.positions", raw_pos, ids)
+            names = [f"spawn.positions.{a}" for a in ids]
+            missing = [a for a in ids if a not in pos]
+            if missing:
+                raise y.error("spawn.positions", f"missing agents {missing}")
+        rows = []
+        for a, fld in zip(ids, names):
+            v = pos[a]
+            if isinstance(v, list) and len(v) == 2 and all(_is_num(x) for x in v):
+                if air[ids.index(a)]:
+                    raise y.error(fld, "an airborne vehicle needs 3 coordinates")
+                v = [v[0], v[1], 0.0]  # ned (n, e) or enu (e, n): on the ground either way
+            rows.append(_vec3(y, fld, v))
+        spawn = np.array(rows)
         if frame == "enu":
             spawn = spawn[:, [1, 0, 2]] * np.array([1.0, 1.0, -1.0])
         spawn[~air, 2] = 0.0
@@ -515,10 +548,11 @@ def _load(path, formation: Formation) -> WorldConfig:
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         specs[formation.index(a)] = spec
+    params = _px4_params(y, data.get("params"))
     try:
         return WorldConfig(ids=ids, spawn=_tuple3(spawn), airborne=tuple(bool(a) for a in air), yaw=yaw,
                            origin_lat_deg=float(lat), origin_lon_deg=float(lon), origin_alt_m=float(alt),
                            limits=limits, estimate=estimate, delay=delay, camera=camera, wind=wind,
-                           plant_specs=tuple(specs), seed=seed, source=y.path)
+                           plant_specs=tuple(specs), seed=seed, params=params, source=y.path)
     except ValueError as exc:
         raise y.error("spawn", str(exc).split(": ", 1)[-1]) from None
