@@ -51,9 +51,33 @@ def test_integral_action_removes_the_hidden_drift_the_plain_law_keeps():
     assert np.median(px4[-500:]) < np.median(plain[-500:]) / 4
 
 
-def test_without_integral_the_px4_law_keeps_the_offset_too():
-    no_i = fly("ndo_px4", {"k1": 3.0, "ki": 0.0}, DRIFT)
-    assert np.median(no_i[-500:]) > 0.2
+def test_without_integral_and_drift_observer_the_px4_law_keeps_the_offset_too():
+    bare = fly("ndo_px4", {"k1": 3.0, "ki": 0.0, "kw": 0.0}, DRIFT)
+    assert np.median(bare[-500:]) > 0.2
+    rate_only = fly("ndo_px4", {"k1": 3.0, "ki": 0.0, "kw": 0.8}, DRIFT)
+    assert np.median(rate_only[-500:]) < 0.5 * np.median(bare[-500:])  # the bearing rates reveal the drift
+
+
+def test_bearing_rates_give_the_true_velocity():
+    """w_hat = v_true - v_reported from the bearing rates alone, with the desired ranges, for a
+    follower whose neighbours hold still (a moving neighbour enters its estimate: by design, it
+    then follows that neighbour)."""
+    f = load_formation(SQUARE).embed_3d().to_frame("ned")
+    edges = EdgeSet.for_agents(f)
+    assert edges.range_star is not None and np.allclose(sorted(set(np.round(edges.range_star, 6))), [4.0, 32 ** 0.5])
+    ctrl = make_controller("ndo_px4", edges, {"kw": 1.0, "ki": 0.0, "rate_tau": 0.05, "d_max": 5.0})
+    target = f.target()
+    fi = edges.agent_idx
+    v_true = np.array([[0.3, -0.2, 0.1], [0.0, 0.0, 0.0]])
+    v_rep = np.array([[0.1, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    dt = 0.01
+    p = target.copy()
+    for _ in range(100):
+        g, valid = edges.measured_from_positions(p)
+        ctrl.step(dt, g, valid, v_rep, np.zeros((2, 3)))
+        p[fi] += dt * v_true
+    assert np.allclose(ctrl.w_hat[0], v_true[0] - v_rep[0], atol=0.02)
+    assert np.linalg.norm(ctrl.w_hat[1]) > 0.02  # it sees its neighbour move
 
 
 def test_acceleration_mode_with_the_observer_rejects_drag_and_drift():

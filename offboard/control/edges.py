@@ -33,6 +33,7 @@ class EdgeSet:
     observer: np.ndarray
     neighbour: np.ndarray
     g_star: np.ndarray
+    range_star: np.ndarray | None = None  # (M,) desired distance of each edge (None: unknown)
 
     def __post_init__(self) -> None:
         for name in ("agent_idx", "observer", "neighbour"):
@@ -51,6 +52,12 @@ class EdgeSet:
             raise ValueError(f"EdgeSet.observer: entries must index agent_idx (0..{self.agent_idx.size - 1})")
         g.setflags(write=False)
         object.__setattr__(self, "g_star", g)
+        if self.range_star is not None:
+            r = np.array(self.range_star, dtype=float)
+            if r.shape != (self.observer.size,) or not np.all(np.isfinite(r)) or np.any(r <= 0):
+                raise ValueError(f"EdgeSet.range_star: need ({self.observer.size},) positive finite distances")
+            r.setflags(write=False)
+            object.__setattr__(self, "range_star", r)
         # One-hot scatter matrix (na, M): S @ x sums edge rows into their observer's row.
         S = np.zeros((self.agent_idx.size, self.observer.size))
         S[self.observer, np.arange(self.observer.size)] = 1.0
@@ -79,10 +86,15 @@ class EdgeSet:
             nb.append(pairs[hit, 1])
             gs.append(g_star[hit])
         d = formation.dim
-        return cls(agent_idx,
-                   np.concatenate(obs) if obs else np.zeros(0, int),
-                   np.concatenate(nb) if nb else np.zeros(0, int),
-                   np.concatenate(gs) if gs else np.zeros((0, d)))
+        obs_a = np.concatenate(obs) if obs else np.zeros(0, int)
+        nb_a = np.concatenate(nb) if nb else np.zeros(0, int)
+        try:  # the target shape at the stored leader positions fixes the desired ranges
+            target = formation.target()
+            ranges = np.linalg.norm(target[nb_a] - target[agent_idx[obs_a]], axis=-1)
+            ranges = ranges if np.all(np.isfinite(ranges)) and np.all(ranges > 0) else None
+        except Exception:
+            ranges = None
+        return cls(agent_idx, obs_a, nb_a, np.concatenate(gs) if gs else np.zeros((0, d)), ranges)
 
     # ------------------------------------------------------------------ shapes
 

@@ -129,6 +129,8 @@ class PX4LawGains:
     k2: float = 2.0
     tau_loop: float = 0.5
     vdes_tau: float = 0.3
+    kw: float = 0.8
+    rate_tau: float = 0.15
     use_observer: bool = True
     r: float = 2.0
     m1: float = 1.0
@@ -142,9 +144,9 @@ class PX4LawGains:
     max_accel: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("k1", "k2", "tau_loop", "vdes_tau", "r", "d_max", "observer_max_substep"):
+        for name in ("k1", "k2", "tau_loop", "vdes_tau", "rate_tau", "r", "d_max", "observer_max_substep"):
             _check(self, name, positive=True)
-        for name in ("ki", "m1", "m2", "m3", "m4"):
+        for name in ("ki", "kw", "m1", "m2", "m3", "m4"):
             _check(self, name, nonneg=True)
         for name in ("max_speed", "max_accel", "observer_arg_limit"):
             _check(self, name, positive=True, optional=True)

@@ -40,13 +40,19 @@ class PX4NDOController(_Base):
         self.observer = NonlinearDisturbanceObserver(gn.r, gn.m1, gn.m2, gn.m3, gn.m4, self.shape,
                                                      gn.observer_arg_limit, gn.observer_max_substep, "zoh")
         self.differentiator = DirtyDerivative(gn.vdes_tau, self.shape)
+        self.bearing_rate = DirtyDerivative(gn.rate_tau, self.batch_shape + (edges.m, edges.dim))
+        self.inv_range = 1.0 / (edges.range_star if edges.range_star is not None else np.ones(edges.m))
         self.reset()
 
     def reset(self, v: np.ndarray | None = None) -> None:
         """Observer from v (or the first measured v), d_hat kept: the drift outlives a hold."""
         self.observer.reset(None if v is None else self._agent_array(v, "v"))
         self.differentiator.reset()
+        self.bearing_rate.reset()
+        self._last_valid = None
+        self.v_rep_f: np.ndarray | None = None
         z = np.zeros(self.shape)
+        self.w_hat = z  # drift estimate from the bearing rates (velocity disturbance)
         if not hasattr(self, "d_hat"):
             self.d_hat = z
         self.velocity_command = self.u = self.v_des = self.vdes_dot = z
@@ -54,6 +60,27 @@ class PX4NDOController(_Base):
         self._last_sp: np.ndarray | None = None
         self.saturated = np.zeros(self.shape[:-1], bool)
         self.n_valid = np.zeros(self.shape[:-1], int)
+
+    def _drift_from_bearing_rates(self, dt, g, ok, v, v0) -> np.ndarray:
+        """w_hat = true velocity (from the bearing rates) - reported velocity, low-passed alike.
+
+        g_ij' = P_gij (v_j - v_i) / rho_ij; with the neighbours moving at v0 this sums to
+        M (v0 - v_i), M = sum_j P_gij / rho_ij (rho: the desired ranges), so v_i = v0 - M^-1 sum g'."""
+        restart = None if self._last_valid is None else (ok != self._last_valid)[..., None]
+        self._last_valid = ok
+        g_dot = np.where(ok[..., None], self.bearing_rate.step(dt, g, restart), 0.0)
+        a = dt / (self.gains.rate_tau + dt)
+        self.v_rep_f = v.copy() if self.v_rep_f is None else self.v_rep_f + a * (v - self.v_rep_f)
+        P = np.eye(g.shape[-1]) - g[..., :, None] * g[..., None, :]
+        w = np.where(ok, self.inv_range, 0.0)[..., None, None]
+        M = np.einsum("am,...mij->...aij", self.edges._scatter, P * w)
+        rhs = self.edges.sum_per_agent(g_dot)
+        M = M + 1e-3 * np.eye(g.shape[-1])
+        v_true = v0 - np.linalg.solve(M, rhs[..., None])[..., 0]
+        enough = (self.edges.degree(ok) >= 2)[..., None]
+        w_hat = np.where(enough, v_true - self.v_rep_f, 0.0)
+        self.w_hat, _ = saturate_norm(w_hat, self.gains.d_max)
+        return self.w_hat
 
     def forget_disturbance(self) -> None:
         self.d_hat = np.zeros(self.shape)
@@ -81,6 +108,9 @@ class PX4NDOController(_Base):
         self.d_hat, _ = saturate_norm(d_hat, gn.d_max)
         v_des, _ = saturate_norm(v0 + gn.k1 * b + self.d_hat, gn.max_speed)
         vdes_dot = self.differentiator.step(dt, v_des)
+        if gn.kw > 0:
+            w_hat = self._drift_from_bearing_rates(dt, g, ok, v, v0)
+            v_des = v_des - gn.kw * w_hat
 
         if not self.observer.initialised:
             self.observer.reset(v)
