@@ -1,0 +1,51 @@
+"""A short formation flight on real PX4 SITL (SIH): 2 leaders + 1 follower, the project's daemons and
+`offboard camera` (SIH truth bearings), through benchmarks/px4_sitl/trial.py. Skipped, with the
+reason, where no PX4 build is available ($PX4_SITL_BUILD, or ../shared/px4-sitl/ beside the
+checkout) or a private network namespace cannot be made (needs root)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from offboard import px4_sitl
+
+ROOT = Path(__file__).resolve().parents[1]
+MISSION_S = 35.0
+
+
+def _skip_reason():
+    why = px4_sitl.why_unavailable()
+    if why:
+        return why
+    if os.geteuid() != 0:
+        return "flying PX4 SITL in a private network namespace needs root (unshare CLONE_NEWNET)"
+    if px4_sitl.free_first_index(3) is None:
+        return "no 3 free PX4 instance indices (/tmp/px4_lock-0..9 held by other PX4 processes)"
+    return None
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(_skip_reason() is not None, reason=str(_skip_reason()))
+def test_px4_sitl_triangle_converges_and_stops_cleanly(tmp_path):
+    out = tmp_path / "trial"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "px4_sitl" / "trial.py"), "--setup-name", "triangle",
+                        "--law-name", "px4_velocity", "--out", str(out), "--duration", f"{MISSION_S:g}", "--seed", "1"],
+                       capture_output=True, text=True, timeout=280, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((out / "trial.json").read_text())
+    for d in res["daemons"]:
+        assert d["exit_code"] == 0, d
+        assert d["summary"]["final_mode"] == "HOLD", d  # on-stop HOLD confirmed from HEARTBEAT
+    m = res["metrics"]
+    truth = m["series"]["truth"]["follower_edges"]
+    start, final = truth[0], m["steady"]["truth"]["final_follower_edges"]
+    assert start > 0.5, "the follower did not start away from its slot"
+    assert final < 0.15 and final < start / 4, (start, final)
+    assert m["min_separation_m"] > 0.6 * m["nominal_min_separation_m"]
+    for name, ev in m["daemon_events"].items():
+        assert ev.get("link_lost", 0) == 0 and ev.get("hold_bearings", 0) == 0, (name, ev)
+    assert all(px4 < 40 for px4 in res["cpu_percent"]["px4"])
