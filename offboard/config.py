@@ -62,6 +62,7 @@ class ControlConfig:
     setpoint: str = "velocity"
     gains: dict = field(default_factory=dict)  # user overrides only
     leader_kp: float = 1.0
+    leader_setpoint: str = "position"  # position: PX4's position hold on p_ref(t) (+ v0 feed-forward); velocity: v0 + kp (p_ref - p)
     min_neighbours: int = 2  # one bearing (or parallel ones) does not fix a position
 
     def controller_gains(self, limits: Limits) -> dict:

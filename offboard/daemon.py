@@ -44,6 +44,7 @@ from .reference import LeaderTracker  # noqa: E402
 from .safety import Envelope, Mode, Setpoint, Supervisor  # noqa: E402
 from .sim.metrics import convergence_time  # noqa: E402
 
+LEADER_POSITION_RANGE_M = 2.0  # leaders use PX4's position hold only this close to their reference
 CONVERGENCE_THRESHOLD = 0.1  # own-edge bearing error that counts as "converged" (summary)
 EXIT_OK, EXIT_ERROR, EXIT_HANDSHAKE, EXIT_STOP_UNCONFIRMED, EXIT_LEFT_OFFBOARD = 0, 1, 3, 4, 5
 
@@ -460,9 +461,15 @@ class Daemon:
                 # p_ref(t) = p_start + integral of v0 from the *shared* start: a leader that joins
                 # late catches up (saturated), so the leaders stay where the formation needs them
                 self.tracker = LeaderTracker(cfg.reference, np.asarray(p_start, float), cfg.control.leader_kp)
-            sp = Setpoint.vel(self.tracker.velocity_setpoint(tm, p))
+            p_ref = self.tracker.p_ref(tm)
+            if cfg.control.leader_setpoint == "position" and np.all(np.isfinite(p)) \
+                    and np.linalg.norm(p_ref - p) < LEADER_POSITION_RANGE_M:
+                sp = Setpoint("position_velocity", position=p_ref, velocity=np.asarray(v0, float))
+            else:  # far from the reference (or asked): our saturated velocity law brings it back
+                sp = Setpoint.vel(self.tracker.velocity_setpoint(tm, p))
         else:
-            u = np.asarray(self.ctrl.step(dt, g, valid, v[None], v0[None], v0_dot[None]))[0]
+            extra = {"age": snap.age[self._edge_slot]} if getattr(self.ctrl, "accepts_age", False) else {}
+            u = np.asarray(self.ctrl.step(dt, g, valid, v[None], v0[None], v0_dot[None], **extra))[0]
             ehat = np.asarray(getattr(self.ctrl, "E_hat", np.full((1, 3), np.nan)))[0]
             if cfg.control.setpoint == "acceleration":
                 sp = Setpoint.acc(u)

@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FORMATIONS_DIR = ROOT / "configs" / "formations"
 FORMATIONS = ("cube", "pentagon", "lattice27")
 SCENARIOS = ("static", "constant", "time-varying", "disturbance")
-LAWS = ("ndo_backstepping", "bearing_pd")
+LAWS = ("ndo_px4", "ndo_backstepping", "bearing_plain", "bearing_pd")
 SAMPLE_HZ = 10.0
 DEFAULT_EDGE_BOUND = 0.3  # |g_ij - g*_ij| per edge: about 17 degrees (see docs/demo.md: the estimate floor)
 
@@ -368,7 +368,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--formation", default="cube", help=f"{' | '.join(FORMATIONS)} | PATH (default cube)")
     p.add_argument("--scenario", choices=SCENARIOS, default="constant",
                    help="leader motion: static, constant v0, time-varying v0, or constant v0 in wind (default constant)")
-    p.add_argument("--law", choices=LAWS, default="ndo_backstepping", help="follower control law (default ndo_backstepping)")
+    p.add_argument("--law", choices=LAWS, default="ndo_px4",
+                   help="follower control law (default ndo_px4, the one that flies PX4 best: docs/px4-sitl.md)")
     p.add_argument("--setpoint", choices=("velocity", "acceleration"), default="velocity",
                    help="setpoint type the daemons stream (default velocity)")
     p.add_argument("--noise-deg", type=float, default=0.5, help="bearing noise, deg per axis (default 0.5)")

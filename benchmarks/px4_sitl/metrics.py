@@ -3,8 +3,9 @@
 Bearing error of an edge (i, j): |g_ij - g*_ij|, g_ij = (p_j - p_i) / |p_j - p_i|, computed from
 positions resampled at 10 Hz. ``follower_edges``: sum over the edges with a follower at either
 end (what the followers can correct); ``all_edges``: sum over every edge (the leaders' own edge
-included). Steady values are medians over the second half of the mission. Settle time: mission
-time after which the truth follower-edge error stays below ``SETTLE_THRESHOLD``.
+included). Steady values are medians over the second half of the mission. Settle time: first
+mission time at which the 2 s rolling median of the truth follower-edge error is below
+``SETTLE_THRESHOLD``; ``above_threshold_fraction``: share of the second half spent above it.
 """
 
 from __future__ import annotations
@@ -54,14 +55,18 @@ def edge_errors(P: np.ndarray, edges: np.ndarray, g_star: np.ndarray) -> np.ndar
     return np.linalg.norm(g - g_star[None], axis=-1)
 
 
-def settle_time(t: np.ndarray, err: np.ndarray, threshold: float) -> float | None:
-    above = ~(err < threshold)
-    if above.all():
+def settle_time(t: np.ndarray, err: np.ndarray, threshold: float, window_s: float = 2.0) -> float | None:
+    """First time the rolling median (``window_s``) of ``err`` is below ``threshold`` (None: never).
+    A floor that the noise crosses now and then would make "stays below" meaningless."""
+    if t.size < 2:
         return None
-    if not above.any():
-        return 0.0
-    last = int(np.nonzero(above)[0].max())
-    return None if last == t.size - 1 else float(t[last + 1])
+    w = max(1, int(round(window_s / (t[1] - t[0]))))
+    e = np.where(np.isfinite(err), err, np.inf)
+    if e.size < w:
+        return None
+    med = np.median(np.lib.stride_tricks.sliding_window_view(e, w), axis=-1)
+    hit = np.nonzero(med < threshold)[0]
+    return float(t[hit[0] + w - 1]) if hit.size else None
 
 
 def _med(x) -> float | None:
@@ -99,6 +104,7 @@ def trial_metrics(record: Path, formation_path: Path, ids: list, start_at: float
         out["series"][source] = {"follower_edges": np.round(fe, 4).tolist(), "all_edges": np.round(ae, 4).tolist()}
         if source == "truth":
             out["settle_time_s"] = settle_time(tm, fe, SETTLE_THRESHOLD)
+            out["above_threshold_fraction"] = float(np.mean(~(fe[half] < SETTLE_THRESHOLD)))
             sep = np.linalg.norm(P[:, :, None] - P[:, None, :], axis=-1)
             iu = np.triu_indices(f.n, 1)
             sep = sep[:, iu[0], iu[1]]

@@ -12,6 +12,14 @@ setups:
     altitude: 5.0
     px4_params: {COM_OBL_RC_ACT: 5}
     camera: [--positions, truth, --frame, ned, --noise-deg, "0"]
+  square_estimate:
+    # as square, but the camera forms bearings from PX4's estimate (GLOBAL_POSITION_INT), the setup
+    # the issue's first trials used: judged on the estimate-based error
+    formation: configs/drones/px4-sitl/square.yaml
+    homes: [[4, 0], [4, 4], [-3, 7], [-4, -3]]
+    altitude: 5.0
+    px4_params: {COM_OBL_RC_ACT: 5}
+    camera: [--positions, estimate, --frame, ned, --noise-deg, "0"]
   triangle:
     # 2 leaders + 1 follower, the short CI flight (tests/test_px4_sitl_flight.py)
     formation: configs/drones/px4-sitl/triangle.yaml

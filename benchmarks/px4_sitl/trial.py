@@ -163,12 +163,17 @@ def run_trial(setup: dict, law: dict, out: Path, *, duration: float, lead: float
         result["sim_skipped_params"] = swarm.skipped_params
     t_boot = swarm.start()
     result["px4_ready_s"] = round(t_boot, 2)
+    version = out / "px4" / "px4" / "VERSION"
+    if not sim and version.exists():
+        result["px4_version"] = version.read_text().split(",")[0].strip()
     procs: list[subprocess.Popen] = []
     try:
         cam_log = open(out / "camera.log", "wb")
         camera = subprocess.Popen(
             [sys.executable, "-m", "offboard.cli", "camera", "--formation", str(formation), "--port-offset", str(first),
              "--sysid-map", sysid_map, "--record", str(out / "record.csv"), "--stats-every", "5",
+             # PX4 instance i: GCS link to 14550 whatever i, truth to 19410+i = 19410 + sysid - 1
+             *([] if sim else ["--gcs-port", "14550", "--truth-port", "19410"]),
              *(["--seed", str(seed)] if seed is not None else []), *camera_args],
             stdout=cam_log, stderr=subprocess.STDOUT, cwd=ROOT)
         procs.append(camera)

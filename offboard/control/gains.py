@@ -131,6 +131,7 @@ class PX4LawGains:
     vdes_tau: float = 0.3
     kw: float = 0.8
     rate_tau: float = 0.15
+    predict_ahead_s: float = 0.0
     use_observer: bool = True
     r: float = 2.0
     m1: float = 1.0
@@ -146,7 +147,7 @@ class PX4LawGains:
     def __post_init__(self) -> None:
         for name in ("k1", "k2", "tau_loop", "vdes_tau", "rate_tau", "r", "d_max", "observer_max_substep"):
             _check(self, name, positive=True)
-        for name in ("ki", "kw", "m1", "m2", "m3", "m4"):
+        for name in ("ki", "kw", "predict_ahead_s", "m1", "m2", "m3", "m4"):
             _check(self, name, nonneg=True)
         for name in ("max_speed", "max_accel", "observer_arg_limit"):
             _check(self, name, positive=True, optional=True)

@@ -52,6 +52,7 @@ class PX4NDOController(_Base):
         self._last_valid = None
         self.v_rep_f: np.ndarray | None = None
         z = np.zeros(self.shape)
+        self.g_dot = np.zeros(self.batch_shape + (self.edges.m, self.edges.dim))
         self.w_hat = z  # drift estimate from the bearing rates (velocity disturbance)
         if not hasattr(self, "d_hat"):
             self.d_hat = z
@@ -61,14 +62,11 @@ class PX4NDOController(_Base):
         self.saturated = np.zeros(self.shape[:-1], bool)
         self.n_valid = np.zeros(self.shape[:-1], int)
 
-    def _drift_from_bearing_rates(self, dt, g, ok, v, v0) -> np.ndarray:
+    def _drift_from_bearing_rates(self, dt, g, ok, v, v0, g_dot) -> np.ndarray:
         """w_hat = true velocity (from the bearing rates) - reported velocity, low-passed alike.
 
         g_ij' = P_gij (v_j - v_i) / rho_ij; with the neighbours moving at v0 this sums to
         M (v0 - v_i), M = sum_j P_gij / rho_ij (rho: the desired ranges), so v_i = v0 - M^-1 sum g'."""
-        restart = None if self._last_valid is None else (ok != self._last_valid)[..., None]
-        self._last_valid = ok
-        g_dot = np.where(ok[..., None], self.bearing_rate.step(dt, g, restart), 0.0)
         a = dt / (self.gains.rate_tau + dt)
         self.v_rep_f = v.copy() if self.v_rep_f is None else self.v_rep_f + a * (v - self.v_rep_f)
         P = np.eye(g.shape[-1]) - g[..., :, None] * g[..., None, :]
@@ -91,13 +89,27 @@ class PX4NDOController(_Base):
             out.append(f"vdes_tau = {self.gains.vdes_tau:g} s is shorter than dt = {dt:g} s: the derivative rings")
         return out
 
-    def step(self, dt: float, g, valid, v, v0, v0_dot=None) -> np.ndarray:
+    accepts_age = True  # step(..., age=) predicts each bearing over its age
+
+    def step(self, dt: float, g, valid, v, v0, v0_dot=None, age=None) -> np.ndarray:
         """Bearings and the reported velocity at t -> acceleration u; ``velocity_command`` is the
-        velocity-mode setpoint."""
+        velocity-mode setpoint. ``age`` (..., M) s: how old each bearing is; the bearing is then
+        predicted to now (+ ``predict_ahead_s``) with its measured rate."""
         if not dt > 0:
             raise ValueError(f"dt: must be > 0, got {dt!r}")
         gn = self.gains
         g, ok = self._bearings(g, valid)
+        restart = None if self._last_valid is None else (ok != self._last_valid)[..., None]
+        self._last_valid = ok
+        self.g_dot = np.where(ok[..., None], self.bearing_rate.step(dt, g, restart), 0.0)
+        horizon = gn.predict_ahead_s
+        if age is not None:
+            age = np.broadcast_to(np.asarray(age, float), ok.shape)
+            horizon = horizon + np.clip(np.where(np.isfinite(age), age, 0.0), 0.0, 0.5)
+        if np.any(horizon):
+            gp = g + self.g_dot * np.asarray(horizon)[..., None]
+            norm = np.linalg.norm(gp, axis=-1, keepdims=True)
+            g = np.where(ok[..., None] & (norm > 0.5), gp / np.where(norm > 0.5, norm, 1.0), g)
         v = self._agent_array(v, "v")
         v = np.where(np.isfinite(v), v, 0.0)
         v0 = self._agent_array(v0, "v0")
@@ -109,7 +121,7 @@ class PX4NDOController(_Base):
         v_des, _ = saturate_norm(v0 + gn.k1 * b + self.d_hat, gn.max_speed)
         vdes_dot = self.differentiator.step(dt, v_des)
         if gn.kw > 0:
-            w_hat = self._drift_from_bearing_rates(dt, g, ok, v, v0)
+            w_hat = self._drift_from_bearing_rates(dt, g, ok, v, v0, self.g_dot)
             v_des = v_des - gn.kw * w_hat
 
         if not self.observer.initialised:
