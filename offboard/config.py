@@ -57,7 +57,7 @@ class VehicleConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    law: str = "ndo_backstepping"
+    law: str = "ndo_px4"
     rate_hz: float = 50.0
     setpoint: str = "velocity"
     gains: dict = field(default_factory=dict)  # user overrides only

@@ -91,15 +91,19 @@ def test_acceleration_mode_with_the_observer_rejects_drag_and_drift():
 def test_limits_and_invalid_bearings():
     g_star = np.array([[1.0, 0, 0], [0, 1.0, 0]])
     edges = EdgeSet(np.array([0]), np.zeros(2, int), np.arange(1, 3), g_star)
-    ctrl = make_controller("ndo_px4", edges, {"k1": 50.0, "max_speed": 2.0, "max_accel": 1.0, "d_max": 0.5})
-    g = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    ctrl = make_controller("ndo_px4", edges, {"k1": 50.0, "max_speed": 2.0, "max_accel": 1.0, "d_max": 0.02})
+    far = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     for _ in range(500):
-        u = ctrl.step(0.02, g, np.ones(2, bool), np.zeros((1, 3)), np.zeros((1, 3)))
+        u = ctrl.step(0.02, far, np.ones(2, bool), np.zeros((1, 3)), np.zeros((1, 3)))
         assert np.linalg.norm(u) <= 1.0 + 1e-9
         assert np.linalg.norm(ctrl.velocity_command) <= 2.0 + 1e-9
-    assert np.linalg.norm(ctrl.d_hat) == pytest.approx(0.5)
+    assert np.allclose(ctrl.d_hat, 0.0)  # far from the formation: no integral wind-up
+    near = np.array([[np.cos(0.05), np.sin(0.05), 0.0], [0.0, 1.0, 0.0]])
+    for _ in range(500):
+        ctrl.step(0.02, near, np.ones(2, bool), np.zeros((1, 3)), np.zeros((1, 3)))
+    assert np.linalg.norm(ctrl.d_hat) == pytest.approx(0.02)  # integrates near it, bounded by d_max
     frozen = ctrl.d_hat.copy()
-    ctrl.step(0.02, g, np.array([True, False]), np.zeros((1, 3)), np.zeros((1, 3)))
+    ctrl.step(0.02, near, np.array([True, False]), np.zeros((1, 3)), np.zeros((1, 3)))
     assert np.allclose(ctrl.d_hat, frozen)  # one valid edge: the integral does not move
     ctrl.step(0.02, np.full((2, 3), np.nan), np.zeros(2, bool), np.full((1, 3), np.nan), np.zeros((1, 3)))
     assert np.all(np.isfinite(ctrl.velocity_command)) and np.all(np.isfinite(ctrl.u))

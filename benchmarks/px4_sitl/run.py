@@ -138,6 +138,16 @@ def plots(trials: list[dict], out: Path) -> list[Path]:
     return [p1, p2]
 
 
+def recompute(t: dict, d: Path) -> dict:
+    sys.path.insert(0, str(HERE))
+    sys.path.insert(0, str(ROOT))
+    from metrics import trial_metrics
+
+    logs = sorted((d / "logs").glob("drone*.csv"))
+    return trial_metrics(d / "record.csv", (ROOT / t["setup"]["formation"]).resolve(), t["ids"], t["start_at"],
+                         t["duration"], daemon_logs=logs)
+
+
 def run_one(a, law: str, d: Path, seed: int) -> tuple[bool, str]:
     """One trial in its own process; ok when every daemon ended with exit code 0 (a daemon whose
     PX4 refused to arm, e.g. starved of CPU, makes the trial a failed attempt)."""
@@ -191,7 +201,10 @@ def main(argv=None) -> int:
     trials = []
     for law in laws:
         for f in sorted(x for x in raw.glob(f"{law}-*/trial.json") if ".failed" not in x.parent.name):
-            trials.append(json.loads(f.read_text()))
+            t = json.loads(f.read_text())
+            if a.report_only and (f.parent / "record.csv").exists():  # metrics as defined now
+                t["metrics"] = recompute(t, f.parent)
+            trials.append(t)
     if not trials:
         print("no trials", file=sys.stderr)
         return 1

@@ -353,14 +353,16 @@ def acf_time(windows: list[np.ndarray], dt: float, nlag: int = 400) -> float:
 def error_stats(pos_windows: list[np.ndarray], vel_windows: list[np.ndarray], offsets: np.ndarray,
                 dt: float) -> dict[str, float]:
     """Statistics of estimate errors in windows of ~30 s (each (m, 3), sampled every dt): std about
-    each window's mean (pooled RMS), 1/e time of the autocorrelation, horizontal (h) and vertical
-    (v); ``offsets`` (k, 3): per-vehicle (per-run) mean position errors -> their RMS."""
+    each window's mean (sd, pooled RMS), 1/e time of the autocorrelation (tau), std of successive
+    differences / sqrt 2 (hf: white noise plus the fast part), horizontal (h) and vertical (v);
+    ``offsets`` (k, 3): per-vehicle (per-run) mean position errors -> their RMS."""
     out = {}
     for q, ws in (("pos", pos_windows), ("vel", vel_windows)):
         for g, axes in (("h", (0, 1)), ("v", (2,))):
             xs = [w[:, j] for w in ws for j in axes]
             out[f"{q}_sd_{g}"] = float(np.sqrt(np.mean([np.var(x) for x in xs])))
             out[f"{q}_tau_{g}"] = acf_time(xs, dt)
+            out[f"{q}_hf_{g}"] = float(np.sqrt(np.mean([np.var(np.diff(x)) for x in xs]) / 2))
     out["pos_offset_h"] = float(np.sqrt(np.mean(offsets[:, :2] ** 2)))
     out["pos_offset_v"] = float(np.sqrt(np.mean(offsets[:, 2] ** 2)))
     return out

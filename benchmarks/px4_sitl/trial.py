@@ -221,6 +221,8 @@ def run_trial(setup: dict, law: dict, out: Path, *, duration: float, lead: float
 
 
 def main(argv=None) -> int:
+    # SIGTERM (run.py stopped, CI timeout) unwinds through run_trial's finally: PX4 and children stop
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--setup", type=Path, default=Path(__file__).with_name("setups.yaml"))
     p.add_argument("--setup-name", default="square")

@@ -16,11 +16,12 @@ formation: ../formations/cube.yaml   # relative to this file; ENU or NED, 2D or 
 role: follower                 # optional: leader | follower; must agree with the formation's leaders
 
 control:
-  law: ndo_backstepping        # ndo_backstepping (the paper) | bearing_pd (the paper's baseline)
+  law: ndo_px4                 # ndo_px4 (the paper's law for PX4, docs/algorithm.md C9b) | ndo_backstepping (the paper, literal) | bearing_plain | bearing_pd
   rate_hz: 50                  # fixed control rate
-  setpoint: velocity           # velocity: v0 + alpha | acceleration: the full law's u
+  setpoint: velocity           # velocity (what flies PX4 best) | acceleration: the law's u
   gains: {}                    # overrides of the daemon's gains (docs/daemon.md), e.g. {k1: 0.6, k2: 1.5}
   leader_kp: 1.0               # 1/s: leader feedback on its reference position (and of every hold)
+  leader_setpoint: position    # position: PX4's position hold on the reference | velocity: v0 + leader_kp (p_ref - p)
   min_neighbours: 2            # fewer valid bearings than this for timeouts.bearing_loss_s -> hold
 
 limits:                        # applied to every setpoint (safety envelope)

@@ -125,7 +125,8 @@ class PX4LawGains:
 
     k1: float = 3.0
     ki: float = 0.6
-    d_max: float = 1.0
+    integrate_below: float = 0.3
+    d_max: float = 0.5
     k2: float = 2.0
     tau_loop: float = 0.5
     vdes_tau: float = 0.3
@@ -145,7 +146,8 @@ class PX4LawGains:
     max_accel: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("k1", "k2", "tau_loop", "vdes_tau", "rate_tau", "r", "d_max", "observer_max_substep"):
+        for name in ("k1", "k2", "tau_loop", "vdes_tau", "rate_tau", "r", "d_max", "integrate_below",
+                     "observer_max_substep"):
             _check(self, name, positive=True)
         for name in ("ki", "kw", "predict_ahead_s", "m1", "m2", "m3", "m4"):
             _check(self, name, nonneg=True)

@@ -116,13 +116,18 @@ class PX4NDOController(_Base):
         b = bearing_term(self.edges, g, ok)
         n_valid = self.edges.degree(ok)
         enough = (n_valid >= 2)[..., None]
-        d_hat = np.where(enough, self.d_hat + dt * gn.ki * b, self.d_hat)
+        # conditional integration: only near the formation (no wind-up during the approach)
+        near = enough & (np.linalg.norm(b, axis=-1, keepdims=True) < gn.integrate_below)
+        d_hat = np.where(near, self.d_hat + dt * gn.ki * b, self.d_hat)
         self.d_hat, _ = saturate_norm(d_hat, gn.d_max)
         v_des, _ = saturate_norm(v0 + gn.k1 * b + self.d_hat, gn.max_speed)
         vdes_dot = self.differentiator.step(dt, v_des)
         if gn.kw > 0:
             w_hat = self._drift_from_bearing_rates(dt, g, ok, v, v0, self.g_dot)
-            v_des = v_des - gn.kw * w_hat
+            # the desired ranges stand in for the true ones only near the formation: far away they
+            # under-read the own speed and the term would push on (1 below, 0 above twice the band)
+            weight = np.clip(2.0 - np.linalg.norm(b, axis=-1, keepdims=True) / gn.integrate_below, 0.0, 1.0)
+            v_des = v_des - gn.kw * weight * w_hat
 
         if not self.observer.initialised:
             self.observer.reset(v)

@@ -5,7 +5,7 @@ vehicle: {id: 3, sysid: 3, url: 'udpin://0.0.0.0:14542'}
 formation: square.yaml
 role: follower
 control:
-  law: ndo_backstepping
+  law: ndo_px4
   setpoint: velocity
   rate_hz: 50.0
   gains: {}

@@ -5,7 +5,7 @@ vehicle: {id: 2, sysid: 2, url: 'udpin://0.0.0.0:14541'}
 formation: ../../formations/cube.yaml
 role: leader
 control:
-  law: ndo_backstepping
+  law: ndo_px4
   setpoint: velocity
   rate_hz: 50.0
   gains: {}

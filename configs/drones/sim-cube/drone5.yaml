@@ -5,7 +5,7 @@ vehicle: {id: 5, sysid: 5, url: 'udpin://0.0.0.0:14544'}
 formation: ../../formations/cube.yaml
 role: follower
 control:
-  law: ndo_backstepping
+  law: ndo_px4
   setpoint: velocity
   rate_hz: 50.0
   gains: {}
