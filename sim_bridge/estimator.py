@@ -1,10 +1,9 @@
 """What PX4 reports is its EKF estimate, not the truth; and its loop answers a setpoint late.
 
-``EstimateModel``: per vehicle a slowly varying (first-order Gauss-Markov) position and velocity
-bias plus white noise per telemetry sample, sized from docs/simulator.md ("Estimate-error and
-delay model"; PX4 SITL: position 0.3-0.5 m off on average, up to ~1.2 m mostly in height, velocity
-0.2-0.3 m/s). The physics flies the biased estimate (``Fleet(estimator=...)``), telemetry reports
-``estimate(pos, vel)``.
+``EstimateModel``: per vehicle a constant position offset plus Gauss-Markov position and
+velocity biases and white noise per telemetry sample, fitted to PX4 SIH's LOCAL_POSITION_NED -
+truth (docs/simulator.md, "Estimate-error and delay model", "Fidelity to PX4 SIH"). The physics
+flies the biased estimate (``Fleet(estimator=...)``), telemetry reports ``estimate(pos, vel)``.
 
 ``DelayLine``: a pure transport delay between a received setpoint and ``Fleet.command``, separate
 for the horizontal (x, y, yaw) and vertical (z) parts. Pure numpy/Python, no I/O.
@@ -27,32 +26,72 @@ def _check_nonneg(obj, names) -> None:
             raise ValueError(f"{type(obj).__name__}.{name}: must be a finite number >= 0, got {v!r}")
 
 
+# (1 + x) exp(-x) = exp(-1): a cascade of two first-order lags with time constant tau / X_E has
+# the autocorrelation (1 + t/T) exp(-t/T), T = tau / X_E, which falls to 1/e at tau.
+_X_E = 2.146193
+
+
 @dataclass(frozen=True)
 class EstimateParams:
-    """Estimate error model. Stationary standard deviations are per axis.
+    """Estimate error model, per axis. Fitted to PX4 SIH (docs/simulator.md, "Fidelity to PX4 SIH").
 
-    Horizontal position bias std ``pos_bias_sigma_m``; vertical = ``height_extra`` times that.
-    Biases are Gauss-Markov with correlation times ``pos_bias_tau_s`` / ``vel_bias_tau_s``; the
-    white noise is drawn per ``estimate`` call (one telemetry sample)."""
+    Position error = a constant per-vehicle offset (the EKF origin's error; std
+    ``pos_offset_sigma_m`` horizontal, ``pos_offset_sigma_z_m`` vertical) + a Gauss-Markov bias
+    (std ``pos_bias_sigma_m`` horizontal, ``height_extra`` times that vertical, correlation time
+    ``pos_bias_tau_s``). Velocity error = a Gauss-Markov bias (std ``vel_bias_sigma`` horizontal,
+    ``vel_bias_sigma_z`` vertical, correlation times ``vel_bias_tau_s`` / ``vel_bias_tau_z_s``).
+    ``bias_order`` 2: white noise through two equal first-order lags (autocorrelation
+    (1 + t/T) exp(-t/T), spectrum ~f^-4, as PX4's EKF output); 1: one lag (exp(-t/tau)). Either
+    way tau is the 1/e time of the autocorrelation. White noise is drawn per ``estimate`` call
+    (one telemetry sample)."""
 
     enabled: bool = True
-    pos_bias_sigma_m: float = 0.15
-    height_extra: float = 3.0
-    pos_bias_tau_s: float = 30.0
-    vel_bias_sigma: float = 0.14
-    vel_bias_tau_s: float = 20.0
-    pos_noise_m: float = 0.03
-    vel_noise: float = 0.05
+    pos_bias_sigma_m: float = 0.12
+    height_extra: float = 1.45
+    pos_bias_tau_s: float = 3.2
+    pos_offset_sigma_m: float = 0.16
+    pos_offset_sigma_z_m: float = 0.33
+    vel_bias_sigma: float = 0.185
+    vel_bias_sigma_z: float = 0.16
+    vel_bias_tau_s: float = 2.4
+    vel_bias_tau_z_s: float = 3.4
+    bias_order: int = 2
+    pos_noise_m: float = 0.002
+    vel_noise: float = 0.01
 
     def __post_init__(self) -> None:
-        _check_nonneg(self, ("pos_bias_sigma_m", "height_extra", "pos_bias_tau_s", "vel_bias_sigma",
-                             "vel_bias_tau_s", "pos_noise_m", "vel_noise"))
-        if self.pos_bias_tau_s <= 0 or self.vel_bias_tau_s <= 0:
-            raise ValueError("EstimateParams: pos_bias_tau_s and vel_bias_tau_s must be > 0")
+        _check_nonneg(self, ("pos_bias_sigma_m", "height_extra", "pos_bias_tau_s", "pos_offset_sigma_m",
+                             "pos_offset_sigma_z_m", "vel_bias_sigma", "vel_bias_sigma_z", "vel_bias_tau_s",
+                             "vel_bias_tau_z_s", "pos_noise_m", "vel_noise"))
+        if min(self.pos_bias_tau_s, self.vel_bias_tau_s, self.vel_bias_tau_z_s) <= 0:
+            raise ValueError("EstimateParams: pos_bias_tau_s, vel_bias_tau_s and vel_bias_tau_z_s must be > 0")
+        if self.bias_order not in (1, 2):
+            raise ValueError(f"EstimateParams.bias_order: must be 1 or 2, got {self.bias_order!r}")
 
     @classmethod
     def off(cls) -> "EstimateParams":
         return cls(enabled=False)
+
+
+class _GaussMarkov:
+    """(n, 3) stationary Gauss-Markov processes with per-axis std ``sigma`` and 1/e time ``tau``
+    (3,), order 1 or 2 (EstimateParams), started in the stationary distribution."""
+
+    def __init__(self, n: int, sigma: np.ndarray, tau: np.ndarray, order: int, rng: np.random.Generator):
+        self.order, self.rng = order, rng
+        self.tc = np.asarray(tau, dtype=float) / (1.0 if order == 1 else _X_E)
+        self.s1 = sigma * (1.0 if order == 1 else math.sqrt(2.0))  # std of the first stage
+        self.x1 = self.s1 * rng.standard_normal((n, 3))
+        # second stage: variance s1^2 / 2, covariance with the first stage s1^2 / 2
+        self.x = self.x1 if order == 1 else 0.5 * self.x1 + 0.5 * self.s1 * rng.standard_normal((n, 3))
+
+    def update(self, dt: float) -> None:
+        phi = np.exp(-dt / self.tc)
+        if self.order == 2:
+            self.x *= phi
+            self.x += (1.0 - phi) * self.x1
+        self.x1 *= phi
+        self.x1 += self.s1 * np.sqrt(1.0 - phi * phi) * self.rng.standard_normal(self.x1.shape)
 
 
 class EstimateModel:
@@ -65,11 +104,17 @@ class EstimateModel:
         self.rng = rng or np.random.default_rng()
         P = self.params
         self._pending_dt = 0.0
-        self._pos_sigma = np.array([P.pos_bias_sigma_m, P.pos_bias_sigma_m, P.pos_bias_sigma_m * P.height_extra])
-        self._vel_sigma = np.full(3, P.vel_bias_sigma)
+        pos_sigma = np.array([P.pos_bias_sigma_m, P.pos_bias_sigma_m, P.pos_bias_sigma_m * P.height_extra])
+        vel_sigma = np.array([P.vel_bias_sigma, P.vel_bias_sigma, P.vel_bias_sigma_z])
+        self.pos_offset = np.zeros((self.n, 3))
         if P.enabled:  # start in the stationary distribution, so statistics hold from t = 0
-            self.pos_bias = self._pos_sigma * self.rng.standard_normal((self.n, 3))
-            self.vel_bias = self._vel_sigma * self.rng.standard_normal((self.n, 3))
+            self.pos_offset = (np.array([P.pos_offset_sigma_m, P.pos_offset_sigma_m, P.pos_offset_sigma_z_m])
+                               * self.rng.standard_normal((self.n, 3)))
+            self._pos = _GaussMarkov(self.n, pos_sigma, np.full(3, P.pos_bias_tau_s), P.bias_order, self.rng)
+            vel_tau = np.array([P.vel_bias_tau_s, P.vel_bias_tau_s, P.vel_bias_tau_z_s])
+            self._vel = _GaussMarkov(self.n, vel_sigma, vel_tau, P.bias_order, self.rng)
+            self.pos_bias = self.pos_offset + self._pos.x
+            self.vel_bias = self._vel.x
         else:
             self.pos_bias = np.zeros((self.n, 3))
             self.vel_bias = np.zeros((self.n, 3))
@@ -78,7 +123,7 @@ class EstimateModel:
     def enabled(self) -> bool:
         return self.params.enabled
 
-    UPDATE_PERIOD_S = 0.02  # biases change over tens of seconds: 50 Hz is plenty (exact discretisation)
+    UPDATE_PERIOD_S = 0.02  # the biases change over seconds: 50 Hz is plenty
 
     def update(self, dt: float) -> None:
         if not self.params.enabled or dt <= 0:
@@ -87,15 +132,14 @@ class EstimateModel:
         if self._pending_dt < self.UPDATE_PERIOD_S:
             return
         dt, self._pending_dt = self._pending_dt, 0.0
-        P = self.params
-        for b, sigma, tau in ((self.pos_bias, self._pos_sigma, P.pos_bias_tau_s),
-                              (self.vel_bias, self._vel_sigma, P.vel_bias_tau_s)):
-            phi = math.exp(-dt / tau)
-            b *= phi
-            b += sigma * math.sqrt(1.0 - phi * phi) * self.rng.standard_normal(b.shape)
+        self._pos.update(dt)
+        self._vel.update(dt)
+        self.pos_bias = self.pos_offset + self._pos.x
+        self.vel_bias = self._vel.x
 
     def bias(self) -> tuple[np.ndarray, np.ndarray]:
-        """(position bias (n, 3), velocity bias (n, 3)): the smooth part the controllers fly on."""
+        """(position bias incl. the offset (n, 3), velocity bias (n, 3)): the smooth part the
+        controllers fly on."""
         return self.pos_bias, self.vel_bias
 
     def estimate(self, pos: np.ndarray, vel: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -120,8 +164,8 @@ class DelayParams:
     """Setpoint transport delay (s) for the horizontal (x, y, yaw) and vertical (z) parts."""
 
     enabled: bool = True
-    delay_s_xy: float = 0.15   # with the loop's own lag: SIH's step response and ~0.5 s effective lag
-    delay_s_z: float = 0.03    # ~0.25 s effective vertical lag
+    delay_s_xy: float = 0.02   # SIH: setpoint sent -> PX4's attitude setpoint moves, 0-0.02 s; the
+    delay_s_z: float = 0.02    # attitude loop's own delay is in the physics (VehicleLimits.tilt_delay_s)
 
     def __post_init__(self) -> None:
         _check_nonneg(self, ("delay_s_xy", "delay_s_z"))
@@ -227,7 +271,7 @@ class DelayLine:
     vehicle's newest entry old enough in one pass, and drops entries older than both parts in effect.
     """
 
-    def __init__(self, n: int, delay_s_xy: float = 0.15, delay_s_z: float = 0.03, enabled: bool = True,
+    def __init__(self, n: int, delay_s_xy: float = 0.02, delay_s_z: float = 0.02, enabled: bool = True,
                  origin_ned: np.ndarray | None = None):
         DelayParams(enabled, delay_s_xy, delay_s_z)  # validates
         self.n = int(n)

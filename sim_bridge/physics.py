@@ -7,13 +7,15 @@ z = 0 (every home sits at the same altitude). The server converts each vehicle's
 Model (docs/simulator.md, "Vehicle model"):
 - PX4's multicopter position controller, per axis: position P loop (MPC_XY_P, MPC_Z_P) -> velocity
   setpoint (+ feedforward) -> velocity PID (MPC_*_VEL_{P,I,D}_ACC) with tracking anti-windup ->
-  acceleration setpoint (+ feedforward) -> limits (MPC_ACC_*, MPC_TILTMAX_AIR) -> a first-order
-  thrust lag (``accel_time_constant``) -> the vehicle. NaN in a setpoint axis = not controlled,
-  as in PX4's trajectory_setpoint.
+  acceleration setpoint (+ feedforward) -> limits (MPC_ACC_*, MPC_TILTMAX_AIR) -> thrust: the
+  horizontal part (attitude) through a delay and a lag (``tilt_delay_s``, ``tilt_time_constant``),
+  the vertical through ``accel_time_constant`` -> the vehicle. NaN in a setpoint axis = not
+  controlled, as in PX4's trajectory_setpoint.
 - The loop runs on the *estimated* state when an ``EstimateModel`` is attached (PX4 flies its EKF
   estimate, not the truth), so estimate bias moves the true vehicle.
 - The airframe has SIH's linear drag (SIH_KDV / SIH_MASS = 1 /s) relative to the air (wind).
-  Drag plus PX4's default velocity gains give SIH's measured velocity step response.
+  Drag plus PX4's default velocity gains and the attitude lag give SIH's recorded step responses
+  (tests/test_px4_fidelity.py).
 - Optional per-vehicle plant terms (offboard.sim.plants: ``acceleration(t, p, v, u) -> a``) replace
   the nominal "acceleration = thrust acceleration" of an airborne, armed vehicle.
 """
@@ -21,6 +23,7 @@ Model (docs/simulator.md, "Vehicle model"):
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
@@ -59,7 +62,10 @@ class VehicleLimits:
     # Kept for a simpler model: 0 = use the PX4 PID loop above (default). > 0 = a first-order
     # velocity loop with this time constant instead (no integrator, no drag compensation).
     vel_time_constant: float = 0.0
-    accel_time_constant: float = 0.05  # s, thrust/attitude lag from acceleration setpoint
+    accel_time_constant: float = 0.05  # s, vertical (collective) thrust lag: SIH_T_TAU
+    # horizontal thrust = attitude: a pure delay, then a first-order lag (fitted to SIH's attitude steps)
+    tilt_delay_s: float = 0.09
+    tilt_time_constant: float = 0.14
     land_speed: float = 0.7           # MPC_LAND_SPEED
     takeoff_speed: float = 1.5        # MPC_TKO_SPEED
     spool_up_s: float = 3.0           # armed -> first possible liftoff
@@ -70,8 +76,8 @@ class VehicleLimits:
                 raise ValueError(f"VehicleLimits.{name}: must be a finite number >= 0, got {value!r}")
         if not 0 < self.mpc_tiltmax_air_deg < 90:
             raise ValueError(f"VehicleLimits.mpc_tiltmax_air_deg: must be in (0, 90), got {self.mpc_tiltmax_air_deg}")
-        if self.accel_time_constant <= 0:
-            raise ValueError("VehicleLimits.accel_time_constant: must be > 0")
+        if self.accel_time_constant <= 0 or self.tilt_time_constant <= 0:
+            raise ValueError("VehicleLimits.accel_time_constant and tilt_time_constant: must be > 0")
 
 
 class SetpointKind(IntEnum):
@@ -233,6 +239,7 @@ class Fleet:
         self._vel_int = np.zeros((self.n, 3))
         self._a_thr = np.zeros((self.n, 3))  # achieved thrust acceleration incl. gravity (net, no drag)
         self._a_thr[~air] = (0.0, 0.0, 0.0)
+        self._tilt_buf = deque([(-math.inf, np.zeros((self.n, 2)))])  # (t, horizontal thrust setpoint)
         self.armed_time = np.where(air, limits.spool_up_s, 0.0)
         self._set_gains()
         self._dirty = True
@@ -456,7 +463,16 @@ class Fleet:
         airborne = flying | may_lift | ~(self.armed | self.landed)
         # thrust: first-order lag toward the setpoint; motors off -> gravity only
         target = np.where(self.armed[:, None], u, _GRAVITY)
-        self._a_thr += (1.0 - math.exp(-dt / L.accel_time_constant)) * (target - self._a_thr)
+        if L.tilt_delay_s > 0:  # the attitude loop answers the horizontal part late
+            buf = self._tilt_buf
+            buf.append((self.t, target[:, :2].copy()))
+            due = self.t - L.tilt_delay_s + 1e-9
+            while len(buf) > 1 and buf[1][0] <= due:
+                buf.popleft()
+            target[:, :2] = buf[0][1]
+        a_xy = 1.0 - math.exp(-dt / L.tilt_time_constant)
+        a_z = 1.0 - math.exp(-dt / L.accel_time_constant)
+        self._a_thr += np.array([a_xy, a_xy, a_z]) * (target - self._a_thr)
         a = self._a_thr.copy()
         for plant, ks in self._plant_groups:
             on = flying[ks]

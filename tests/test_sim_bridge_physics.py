@@ -35,7 +35,8 @@ def run(fleet: Fleet, seconds: float, dt: float = DT, every=None):
 # ---------------------------------------------------------------- velocity / acceleration loops
 
 def test_velocity_step_matches_sih_through_the_default_delay():
-    """SIH: a 2 m/s step reached 1.2 m/s after 1 s and 1.5 m/s after 3 s."""
+    """Recorded SIH (tests/data/px4_sih, 1 m/s north from a position hold, PX4's estimate): 0.65 of
+    the step after 1 s, 0.77-0.80 after 3 s (tests/test_px4_fidelity.py replays the recording)."""
     f = hover()
     line = DelayLine.from_params(1, DelayParams())
     line.push(0.0, 0, Setpoint(V, vel=np.array([2.0, 0.0, 0.0])))
@@ -47,8 +48,8 @@ def test_velocity_step_matches_sih_through_the_default_delay():
         for t in (1.0, 3.0):
             if abs(f.t - t) < DT / 2:
                 seen[t] = f.vel[0, 0]
-    assert seen[1.0] == pytest.approx(1.2, abs=0.05)
-    assert seen[3.0] == pytest.approx(1.5, abs=0.08)  # 1.57 with SIH's drag and PX4's gains
+    assert seen[1.0] / 2 == pytest.approx(0.65, abs=0.03)
+    assert seen[3.0] / 2 == pytest.approx(0.785, abs=0.03)
     assert abs(f.pos[0, 2] + 10.0) < 0.05  # height held meanwhile
 
 
@@ -87,16 +88,17 @@ def test_loop_behaves_like_the_observed_delays():
 def test_acceleration_setpoint_is_tracked_through_a_short_lag():
     f = hover(limits=VehicleLimits(drag_per_s=0.0))
     f.command(0, A, acc=[1.0, -0.5, 0.0])
-    run(f, 0.04)
-    assert f.acc[0, 0] < 0.9  # first-order lag (tau 0.05 s)
-    run(f, 0.5)
+    run(f, 0.08)
+    assert f.acc[0, 0] == 0.0  # the attitude loop's delay (tilt_delay_s 0.09 s), then its lag
+    run(f, 1.0)
     np.testing.assert_allclose(f.acc[0], [1.0, -0.5, 0.0], atol=0.01)
-    # with SIH's drag the acceleration peaks near 0.85 of the setpoint and fades toward v = a/drag
+    # with SIH's drag the acceleration peaks near 0.73 of the setpoint after 0.4 s and fades
+    # toward v = a/drag (SIH recorded, replayed in tests/test_px4_fidelity.py)
     g = hover()
     g.command(0, A, acc=[1.0, 0.0, 0.0])
     peak = []
-    run(g, 0.4, every=lambda fl: peak.append(fl.acc[0, 0]))
-    assert 0.75 < max(peak) < 0.95
+    run(g, 0.6, every=lambda fl: peak.append(fl.acc[0, 0]))
+    assert 0.65 < max(peak) < 0.8
     run(g, 8.0, dt=0.01)
     assert g.vel[0, 0] == pytest.approx(1.0 / g.limits.drag_per_s, rel=0.02)
 
@@ -134,8 +136,8 @@ def test_speed_acceleration_and_tilt_limits_hold(drag):
         assert worst["tilt"] == pytest.approx(lim_tilt, abs=1e-3)
     assert L.mpc_z_vel_max_up * 0.95 < worst["up"] <= L.mpc_z_vel_max_up * over
     assert L.mpc_z_vel_max_dn * 0.95 < worst["dn"] <= L.mpc_z_vel_max_dn * over
-    # the thrust lag keeps the vehicle a little under the limits while drag grows
-    assert L.mpc_acc_hor_max * 0.9 < worst["acc_h"] <= L.mpc_acc_hor_max + 1e-6
+    # the thrust lag keeps the vehicle under the limits while drag grows (the attitude lag more)
+    assert L.mpc_acc_hor_max * (0.9 if drag == 0 else 0.75) < worst["acc_h"] <= L.mpc_acc_hor_max + 1e-6
     assert L.mpc_acc_up_max * 0.9 < worst["acc_up"] <= L.mpc_acc_up_max + 1e-6
     assert worst["tilt"] <= lim_tilt + 1e-6
 
@@ -144,7 +146,7 @@ def test_tilt_limit_binds_when_it_is_tighter_than_the_acceleration_limit():
     L = VehicleLimits(mpc_tiltmax_air_deg=20.0, mpc_acc_hor_max=15.0, drag_per_s=0.0)
     f = hover(limits=L)
     f.command(0, A, acc=[10.0, 0.0, 0.0])
-    run(f, 1.0, dt=0.01)
+    run(f, 2.0, dt=0.01)
     assert f.acc[0, 0] == pytest.approx(G * math.tan(math.radians(20.0)), rel=1e-3)
     _, e = f.attitude()
     assert -e[0, 1] == pytest.approx(math.radians(20.0), abs=1e-6)  # nose down to go north
@@ -284,7 +286,7 @@ def test_plant_terms_act_through_the_loop():
     f = hover(2, limits=L, plants=[plant, None])
     f.command(0, A, acc=[0.5, 0.0, 0.0])
     f.command(1, A, acc=[0.5, 0.0, 0.0])
-    run(f, 0.5)
+    run(f, 1.0)
     np.testing.assert_allclose(f.acc[0], [1.5, 0.0, 0.5], atol=0.01)
     np.testing.assert_allclose(f.acc[1], [0.5, 0.0, 0.0], atol=0.01)
     # position hold rejects the constant disturbance (PX4's integrator)
@@ -349,7 +351,7 @@ def test_estimate_errors_have_the_observed_size():
     pn = np.linalg.norm(perr, axis=-1)
     assert 0.3 <= pn.mean() <= 0.5          # facts: 0.3-0.5 m on average
     assert np.percentile(pn, 99) <= 1.5     # up to ~1.2 m
-    assert perr[..., 2].std() > 2 * perr[..., :2].std()  # mostly height
+    assert perr[..., 2].std() > 1.5 * perr[..., :2].std()  # mostly height (SIH recorded: 1.9-2.1x)
     assert 0.2 <= np.linalg.norm(verr, axis=-1).mean() <= 0.3  # facts: 0.2-0.3 m/s
     # slowly varying: consecutive samples (0.5 s apart) are strongly correlated
     c = np.corrcoef(perr[:-1, :, 2].ravel(), perr[1:, :, 2].ravel())[0, 1]
@@ -380,10 +382,11 @@ def test_the_loop_flies_the_estimate_so_zero_velocity_drifts():
     assert 1.0 < drift[: n // 2].mean() < 8.0
     assert drift[n // 2:].max() < 1.5  # HOLD: bounded by the position-estimate error
     pe, _ = est.estimate(f.pos, f.vel, noise=False)
-    # HOLD holds the estimate (up to velocity bias / MPC_XY_P); the truth sits off by the bias
+    # HOLD holds the estimate (up to velocity bias / MPC_XY_P; SIH recorded up to 0.68 m); the
+    # truth sits off by the bias
     est_err = np.linalg.norm(pe[n // 2:] - f.pos_sp[n // 2:], axis=1)
     truth_err = np.linalg.norm(f.pos[n // 2:] - f.pos_sp[n // 2:], axis=1)
-    assert est_err.max() < 0.6 and truth_err.mean() > est_err.mean()
+    assert est_err.max() < 1.0 and truth_err.mean() > est_err.mean()
 
 
 # ---------------------------------------------------------------- delay line
