@@ -1,20 +1,26 @@
 """Fly one PX4 SIH vehicle through a fixed setpoint script and record what it does.
 
 Plain pymavlink on the offboard link (udpin 14540+i) plus the SIH display link (udpin 19410+i,
-HIL_STATE_QUATERNION truth at 25 Hz). 50 Hz setpoints; OFFBOARD after > 1 s of stream (confirmed
-from HEARTBEAT main mode 6), arm, climb to 5 m, then the script (``script()``): position hold 5 s;
-velocity steps N +1 +2 -1 -2, E the same, D -0.5 +0.5 -1 +1 m/s (4 s each, 2 s zero-velocity
-gaps); acceleration steps (mask 3135) +-1 m/s^2 N and E (1.5 s, 2 s zero-velocity recovery);
-30 s zero-velocity hover; 30 s position hold; land. About 2.5 min of flight.
+HIL_STATE_QUATERNION truth at 25 Hz). LOCAL_POSITION_NED, ATTITUDE_QUATERNION and ATTITUDE_TARGET
+are asked for at 50 Hz (MAV_CMD_SET_MESSAGE_INTERVAL). 50 Hz setpoints; OFFBOARD after > 1 s of
+stream (confirmed from HEARTBEAT main mode 6), arm, climb to 5 m, then the script (``script()``):
+position hold 5 s; velocity steps N +1 +2 -1 -2, E the same (height held by a z position
+setpoint, mask 3555), D -0.5 +0.5 -1 +1 m/s (pure velocity), 4 s each with 2 s zero-velocity
+gaps; acceleration steps (mask 3135) +-1 m/s^2 N and E, 1.5 s each, 2 s zero-velocity recovery;
+30 s zero-velocity hover; 30 s position hold; land. About 2 min 55 s from start to landed.
+A velocity-only segment that lets the height fall below 2 m ends early and a "recover" segment
+(position hold at 5 m) is inserted.
 
 Run (instances 6 and 7 only on the shared machine; one run at a time):
 
     SIH_FIRST=6 /work/shared/px4-sitl/start-sih.sh 1 .venv/bin/python benchmarks/px4_sitl/identify.py \
         --instance 6 --out /tmp/px4-ident/run1 --export tests/data/px4_sih/run1
 
---out gets the raw full-rate records (setpoints.csv, lpn.csv, truth.csv, heartbeat.csv,
-events.txt, meta.json); --export writes the committed 25 Hz files (``sih_trace.export``).
-``--export-only --out DIR --export PREFIX`` redoes the export from a raw folder.
+--out gets the raw full-rate records (setpoints.csv, lpn.csv, truth.csv, attitude.csv,
+attitude_target.csv, heartbeat.csv, segments.csv, events.txt, meta.json); --export writes the
+committed 25 Hz files (``sih_trace.export``). ``--export-only --out DIR --export PREFIX`` redoes
+the export from a raw folder. ``--no-truth --pure-velocity`` is a dry run against ``offboard sim``
+(no SIH display link; sim_bridge takes no per-axis masks).
 """
 
 from __future__ import annotations
@@ -63,7 +69,7 @@ def script(hold_ned, pure: bool = False) -> list[tuple[str, tuple | None, float]
     """(name, 9-vector setpoint or None = hold the current estimate, duration s). Horizontal steps
     and their gaps hold the height with a z position setpoint (mask 3555); vertical steps, the
     acceleration steps (mask 3135) and hover_vel are pure velocity / acceleration setpoints."""
-    x0, y0, z0 = hold_ned
+    z0 = hold_ned[2]
     hz, vz = ((NAN, NAN, NAN), 0.0) if pure else ((NAN, NAN, z0), NAN)  # pure: sim_bridge takes no mixed masks
     segs = [("hold", sp9(pos=hold_ned), 5.0)]
     h_gap = sp9(pos=hz, vel=(0.0, 0.0, vz))

@@ -2,14 +2,15 @@
 replay through sim_bridge's physics, step metrics, estimate-error statistics, the plot.
 
 Committed files per run, times in PX4 seconds from the start of the script's first segment:
-- ``<run>.csv.gz`` (gzip-compressed CSV, 5x smaller): 25 Hz at the truth samples: t, truth n e d vn ve vd (HIL_STATE_QUATERNION about
-  the home = the first truth sample on the ground), PX4's estimate en ee ed evn eve evd
+- ``<run>.csv.gz`` (gzip-compressed CSV, 5x smaller), 25 Hz at the truth samples: t, truth
+  n e d vn ve vd (HIL_STATE_QUATERNION about the home = the first truth sample on the ground; its
+  time_usec is 0, so samples are stamped at reception), PX4's estimate en ee ed evn eve evd
   (LOCAL_POSITION_NED interpolated to t), roll pitch yaw (rad, truth), eroll epitch (PX4's
   attitude estimate, ATTITUDE_QUATERNION), sroll spitch (its setpoint, ATTITUDE_TARGET).
 - ``<run>_setpoints.csv``: seg, name, t_start (first send), px py pz vx vy vz ax ay az (nan = not
   controlled): one row per segment; every setpoint of a segment (sent at 50 Hz) is the same.
 
-    python benchmarks/px4_sitl/sih_trace.py --fit      # print the identified figures
+    python benchmarks/px4_sitl/sih_trace.py --fit      # the identified figures, replay vs PX4
     python benchmarks/px4_sitl/sih_trace.py --plot docs/results/px4-sitl/identification.png
 """
 
@@ -40,10 +41,9 @@ def _read(path: pathlib.Path) -> tuple[list[str], list[list[str]]]:
     return rows[0], rows[1:]
 
 
-def _num(path: pathlib.Path, skip=()) -> dict[str, np.ndarray]:
+def _num(path: pathlib.Path) -> dict[str, np.ndarray]:
     head, rows = _read(path)
-    return {h: np.array([float(r[i]) if h not in skip else 0.0 for r in rows]) for i, h in enumerate(head)
-            if h not in skip}
+    return {h: np.array([float(r[i]) for r in rows]) for i, h in enumerate(head)}
 
 
 def wall_to_px4(t_wall: np.ndarray, t_px4: np.ndarray, window_s: float = 2.5):
@@ -227,10 +227,10 @@ class RecordedDisturbance:
         grid = t_start + dt * np.arange(steps + 2)
         self.d = np.stack([np.column_stack([np.interp(grid, tr.t, e[:, j]) for j in range(3)])
                            for tr, e in ((tr, tilt_error_acceleration(tr)) for tr in traces)], axis=1)
-        self.t0, self.dt = t_start, dt
+        self.dt = dt
 
     def acceleration(self, t, p, v, u):
-        i = min(int(round(t / self.dt)), len(self.d) - 1)  # fleet time starts at 0 = t_start
+        i = min(int(round(t / self.dt)), len(self.d) - 1)  # the fleet's clock starts at 0 = t_start
         return u + self.d[i]  # every replayed vehicle flies throughout
 
 
@@ -247,8 +247,9 @@ def replay(traces: list[Trace], limits=None, delay=None, dt: float = 0.004, reco
            ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Fly every trace's setpoint sequence in one Fleet (vehicle k = traces[k]) from its recorded
     truth state at ``t_start`` (integrators 0), through a DelayLine; with ``recorded_bias`` the loop
-    flies the recorded estimate (RecordedBias). Returns per trace (pos, vel) at the trace's t
-    (NaN before t_start)."""
+    flies the recorded estimate (RecordedBias), with ``recorded_tilt`` the thrust carries the
+    recorded attitude-estimate error (RecordedDisturbance). Returns per trace (pos, vel) at the
+    trace's t (NaN outside [t_start, t_stop])."""
     from sim_bridge.estimator import DelayLine, DelayParams
     from sim_bridge.physics import Fleet, VehicleLimits
     limits = limits or VehicleLimits()
@@ -322,6 +323,106 @@ def accel_metrics(t: np.ndarray, v: np.ndarray, s: Segment) -> dict:
     w = (tt >= 0.3) & (tt <= 1.2)
     return {"name": s.name, "axis": ax, "amp": amp, "acc": float(np.polyfit(tt[w], vv[w], 1)[0] / amp),
             "dv": float((vv[-1] - vv[0]) / amp)}
+
+
+def fidelity(traces: list[Trace], limits=None, delay=None, dt: float = 0.01, t_stop: float | None = None) -> dict:
+    """Replay ``traces`` (recorded bias and tilt error on) and compare with PX4's truth.
+
+    Per step segment: RMS velocity error (truth, the step's axes); for velocity steps the gain (mean
+    over the last 1 s / setpoint) and the 63 % rise time, taken in the loop's own frame (truth +
+    recorded velocity-estimate error: what PX4's and the replay's controllers see); for acceleration
+    steps the mean acceleration over 0.3-1.2 s. Pooled per group (h: horizontal velocity steps, v:
+    vertical, a: acceleration). Hover (when replayed): hover_vel_rms, the worst per-axis velocity
+    RMS error on the zero-velocity hover (the drift PX4's velocity-estimate error causes), and
+    hold_pos_err, the mean position error over the last 10 s of the position hold."""
+    sims = replay(traces, limits, delay, dt=dt, t_stop=t_stop)
+    rows = []
+    out: dict = {"steps": rows, "sims": sims}
+    for tr, (sp, sv) in zip(traces, sims):
+        bias = tr.est_vel - tr.vel
+        for s in step_segments(tr, "v") + step_segments(tr, "a"):
+            kind, ax, _ = s.step
+            w = tr.window(s)
+            axes = [2] if (kind == "v" and ax == 2) else [0, 1]
+            r = {"run": tr.name, "name": s.name, "group": "a" if kind == "a" else ("v" if ax == 2 else "h"),
+                 "rms": float(np.sqrt(np.mean((sv[w][:, axes] - tr.vel[w][:, axes]) ** 2))), "n": int(w.sum())}
+            if kind == "v":
+                px, sm = step_metrics(tr.t, tr.est_vel, s), step_metrics(tr.t, sv + bias, s)
+                r.update(gain_px4=px["gain"], gain_sim=sm["gain"], t63_px4=px["t63"], t63_sim=sm["t63"])
+            else:
+                px, sm = accel_metrics(tr.t, tr.vel, s), accel_metrics(tr.t, sv, s)
+                r.update(acc_px4=px["acc"], acc_sim=sm["acc"])
+            rows.append(r)
+        if t_stop is None:
+            w = tr.window(tr.segment("hover_vel"))
+            e = float(np.sqrt(np.mean((sv[w] - tr.vel[w]) ** 2, axis=0)).max())
+            out["hover_vel_rms"] = max(out.get("hover_vel_rms", 0.0), e)
+            w = tr.window(tr.segment("hover_pos"), 20.0)
+            e = float(np.linalg.norm(sp[w] - tr.pos[w], axis=1).mean())
+            out["hold_pos_err"] = max(out.get("hold_pos_err", 0.0), e)
+    for g in ("h", "v", "a"):
+        rs = [r for r in rows if r["group"] == g]
+        out[f"rms_{g}"] = float(np.sqrt(sum(r["rms"] ** 2 * r["n"] for r in rs) / sum(r["n"] for r in rs)))
+        out[f"rms_{g}_max"] = max(r["rms"] for r in rs)
+        if g == "a":
+            d = [r["acc_sim"] - r["acc_px4"] for r in rs]
+            out["acc_diff_max"] = float(np.max(np.abs(d)))
+            out["acc_diff_mean"] = float(np.mean(d))
+            continue
+        dg = [r["gain_sim"] - r["gain_px4"] for r in rs]
+        dt63 = [r["t63_sim"] - r["t63_px4"] for r in rs]
+        out[f"gain_diff_{g}_max"] = float(np.max(np.abs(dg)))
+        out[f"gain_diff_{g}_mean"] = float(np.mean(dg))
+        out[f"t63_diff_{g}_mean"] = float(np.mean(dt63))
+        out[f"t63_diff_{g}_max"] = float(np.max(np.abs(dt63)))
+    return out
+
+
+def step_section_end(traces: list[Trace]) -> float:
+    """t where the step segments are over (the zero-velocity hover starts) in every trace."""
+    return max(tr.segment("hover_vel").t0 for tr in traces)
+
+
+def previous_model():
+    """sim_bridge's defaults before this fit (VehicleLimits, DelayParams, EstimateParams)."""
+    from sim_bridge.estimator import DelayParams, EstimateParams
+    from sim_bridge.physics import VehicleLimits
+    return (VehicleLimits(tilt_delay_s=0.0, tilt_time_constant=0.05),
+            DelayParams(delay_s_xy=0.15, delay_s_z=0.03),
+            EstimateParams(pos_bias_sigma_m=0.15, height_extra=3.0, pos_bias_tau_s=30.0, pos_offset_sigma_m=0.0,
+                           pos_offset_sigma_z_m=0.0, vel_bias_sigma=0.14, vel_bias_sigma_z=0.14,
+                           vel_bias_tau_s=20.0, vel_bias_tau_z_s=20.0, bias_order=1, pos_noise_m=0.03,
+                           vel_noise=0.05))
+
+
+def attitude_steps(traces: list[Trace]) -> dict:
+    """The thrust-direction response to the acceleration steps: for each step the truth attitude's
+    horizontal acceleration (tilt_acceleration) normalised from its level before the step to its
+    mean 0.8-1.2 s after, fitted with a delay + first-order lag (and the time of 50 % of PX4's own
+    attitude setpoint, i.e. the transport delay)."""
+    from scipy.optimize import least_squares
+    ts, ys, t50 = [], [], []
+    for tr in traces:
+        yaw = tr.att[:, 2]
+        a_tru = tilt_acceleration(tr.att)
+        a_sp = tilt_acceleration(np.column_stack([tr.att_sp, yaw]))
+        for s in step_segments(tr, "a"):
+            _, ax, _ = s.step
+            m = (tr.t >= s.t0 - 0.3) & (tr.t < s.t0 + 1.2)
+            tt = tr.t[m] - s.t0
+            for y, dst in ((a_tru[m, ax], ys), (a_sp[m, ax], None)):
+                y = (y - y[tt < 0].mean()) / (y[(tt > 0.8) & (tt < 1.2)].mean() - y[tt < 0].mean())
+                if dst is not None:
+                    ts.append(tt)
+                    ys.append(y)
+                else:
+                    k = np.flatnonzero((y >= 0.5) & (tt > -0.1))[0]
+                    t50.append(tt[k - 1] + (0.5 - y[k - 1]) / (y[k] - y[k - 1]) * (tt[k] - tt[k - 1]))
+    t, y = np.concatenate(ts), np.concatenate(ys)
+    f = lambda p: np.where(t < p[0], 0.0, 1.0 - np.exp(-np.maximum(t - p[0], 0.0) / p[1])) - y  # noqa: E731
+    r = least_squares(f, [0.1, 0.1], bounds=([0.0, 0.005], [0.5, 1.0]))
+    return {"delay_s": float(r.x[0]), "tau_s": float(r.x[1]), "rms": float(np.sqrt(np.mean(r.fun ** 2))),
+            "setpoint_t50_s": float(np.mean(t50)), "steps": len(ts)}
 
 
 def estimate_error(tr: Trace, names=("hover_vel", "hover_pos")) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -416,24 +517,101 @@ def main(argv=None) -> int:
 
 
 def report(traces: list[Trace]) -> None:
-    sims = replay(traces)
-    for tr, (sp, sv) in zip(traces, sims):
-        print(f"== {tr.name}")
-        for s in step_segments(tr):
-            px, sm = step_metrics(tr.t, tr.vel, s), step_metrics(tr.t, sv, s)
-            rms = float(np.sqrt(np.mean((sv[tr.window(s)] - tr.vel[tr.window(s)]) ** 2)))
-            print(f"{s.name:7s} PX4 gain {px['gain']:.3f} t63 {px['t63']:.3f} v1 {px['v1']:.3f} | "
-                  f"sim gain {sm['gain']:.3f} t63 {sm['t63']:.3f} v1 {sm['v1']:.3f} | rms {rms:.3f}")
-        for s in step_segments(tr, "a"):
-            px, sm = accel_metrics(tr.t, tr.vel, s), accel_metrics(tr.t, sv, s)
-            print(f"{s.name:7s} PX4 acc {px['acc']:.3f} dv {px['dv']:.3f} | sim acc {sm['acc']:.3f} dv {sm['dv']:.3f}")
-        print("estimate error in hover", {k: round(v, 3) for k, v in recorded_stats([tr]).items()})
-    print("estimate error in hover, both runs", {k: round(v, 3) for k, v in recorded_stats(traces).items()})
-    print("EstimateModel", {k: round(v, 3) for k, v in model_stats().items()})
+    limits0, delay0, est0 = previous_model()
+    print("attitude response to acceleration steps:", {k: round(v, 3) for k, v in attitude_steps(traces).items()})
+    for name, (lim, dl) in (("fitted defaults", (None, None)), ("previous defaults", (limits0, delay0))):
+        f = fidelity(traces, lim, dl)
+        print(f"== replay, {name}:", {k: round(v, 3) for k, v in f.items() if isinstance(v, float)})
+        if lim is None:
+            for r in f["steps"]:
+                print("   ", {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()})
+    rec = recorded_stats(traces)
+    for tr in traces:
+        print(f"estimate error in hover, {tr.name}:", {k: round(v, 3) for k, v in recorded_stats([tr]).items()})
+    print("estimate error in hover, both runs:", {k: round(v, 3) for k, v in rec.items()})
+    for name, p in (("fitted defaults", None), ("previous defaults", est0)):
+        m = model_stats(p)
+        print(f"EstimateModel, {name} (ratio to the recording):", {k: round(m[k] / rec[k], 2) for k in rec})
 
 
 def plot(traces: list[Trace], path: str) -> None:
-    raise NotImplementedError
+    """Step responses PX4 (truth) vs the simulator's fitted and previous defaults, replayed."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    limits0, delay0, est0 = previous_model()
+    t_stop = step_section_end(traces)
+    new = replay(traces, dt=0.01, t_stop=t_stop)
+    old = replay(traces, limits0, delay0, dt=0.01, t_stop=t_stop)
+    panels = [("run1", "vn+1"), ("run1", "vn+2"), ("run2", "ve-2"), ("run1", "vd-1"), ("run2", "vd+0.5"),
+              ("run2", "an+1"), ("run1", "ae-1")]
+    fig, axs = plt.subplots(2, 4, figsize=(17, 7.5))
+    by_name = {tr.name: k for k, tr in enumerate(traces)}
+    for ax, (run, seg) in zip(axs.flat, panels):
+        k = by_name[run]
+        tr = traces[k]
+        s = tr.segment(seg)
+        _, j, amp = s.step
+        m = (tr.t >= s.t0 - 0.5) & (tr.t < s.t1 + (1.0 if s.step[0] == "v" else 1.5))
+        tt = tr.t[m] - s.t0
+        ax.plot(tt, tr.vel[m, j], "k", lw=2, label="PX4 SIH (truth)")
+        ax.plot(tt, new[k][1][m, j], "C0", label="simulator, fitted")
+        ax.plot(tt, old[k][1][m, j], "C3--", lw=1, label="simulator, previous")
+        if s.step[0] == "v":
+            ax.plot([0, s.t1 - s.t0], [amp, amp], "C2:", label="setpoint")
+        ax.axvline(0, color="0.6", lw=0.5)
+        ax.axvline(s.t1 - s.t0, color="0.6", lw=0.5)
+        kind = "velocity" if s.step[0] == "v" else "acceleration"
+        ax.set_title(f"{run} {seg}: {kind} {amp:+g} {'m/s' if kind == 'velocity' else 'm/s²'} ({'NED'[j]})", fontsize=10)
+        ax.set_xlabel("s after the first setpoint")
+        ax.set_ylabel(f"v{'ned'[j]} (m/s)")
+        ax.grid(alpha=0.3)
+    axs.flat[0].legend(fontsize=8)
+    ax = axs.flat[7]  # estimate error autocorrelation: recorded vs model
+    for q, c in (("vel", "C0"), ("pos", "C1")):
+        rec = [w[:, j] for tr in traces for nm in HOVER for w in [_err(tr, nm, q)] for j in range(3)]
+        ax.plot(*_acf(rec, 0.04), c, lw=2, label=f"{q} error, PX4 hover")
+        mod = _model_windows(None, q)
+        ax.plot(*_acf(mod, 0.04), c + "--", label=f"{q} error, EstimateModel")
+        ax.plot(*_acf(_model_windows(est0, q), 0.04), c + ":", lw=1, label=f"{q}, previous model")
+    ax.set_title("estimate - truth: autocorrelation (hover, 30 s windows)", fontsize=10)
+    ax.set_xlabel("lag (s)")
+    ax.set_xlim(0, 10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.suptitle("PX4 SIH (tests/data/px4_sih) vs sim_bridge physics replaying the same setpoints "
+                 "(recorded estimate and attitude errors replayed)", fontsize=11)
+    fig.tight_layout()
+    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    print(f"[sih_trace] wrote {path}")
+
+
+def _err(tr: Trace, name: str, q: str) -> np.ndarray:
+    _, ep, ev = estimate_error(tr, (name,))
+    return ep if q == "pos" else ev
+
+
+def _acf(xs: list[np.ndarray], dt: float, nlag: int = 250):
+    num, den = np.zeros(nlag), np.zeros(nlag)
+    for x in xs:
+        x = x - x.mean()
+        num += np.correlate(x, x, "full")[len(x) - 1:len(x) - 1 + nlag]
+        den += np.arange(len(x), len(x) - nlag, -1)
+    c = num / den
+    return np.arange(nlag) * dt, c / c[0]
+
+
+def _model_windows(params, q: str, n: int = 100, window_s: float = 29.5, dt: float = 0.04) -> list[np.ndarray]:
+    from sim_bridge.estimator import EstimateModel
+    est = EstimateModel(n, params, np.random.default_rng(0))
+    z = np.zeros((n, 3))
+    xs = []
+    for i in range(int(window_s / dt)):
+        est.update(dt)
+        xs.append(est.estimate(z, z)[0 if q == "pos" else 1])
+    a = np.array(xs)
+    return [a[:, k, j] for k in range(n) for j in range(3)]
 
 
 if __name__ == "__main__":
