@@ -59,9 +59,8 @@ def test_without_integral_and_drift_observer_the_px4_law_keeps_the_offset_too():
 
 
 def test_bearing_rates_give_the_true_velocity():
-    """w_hat = v_true - v_reported from the bearing rates alone, with the desired ranges, for a
-    follower whose neighbours hold still (a moving neighbour enters its estimate: by design, it
-    then follows that neighbour)."""
+    """w_hat = v_true - v_reported from the bearing rates to the leaders alone, with the desired
+    ranges; a neighbouring follower's motion does not enter it (no mutual positive feedback)."""
     f = load_formation(SQUARE).embed_3d().to_frame("ned")
     edges = EdgeSet.for_agents(f)
     assert edges.range_star is not None and np.allclose(sorted(set(np.round(edges.range_star, 6))), [4.0, 32 ** 0.5])
@@ -77,7 +76,7 @@ def test_bearing_rates_give_the_true_velocity():
         ctrl.step(dt, g, valid, v_rep, np.zeros((2, 3)))
         p[fi] += dt * v_true
     assert np.allclose(ctrl.w_hat[0], v_true[0] - v_rep[0], atol=0.02)
-    assert np.linalg.norm(ctrl.w_hat[1]) > 0.02  # it sees its neighbour move
+    assert np.linalg.norm(ctrl.w_hat[1]) < 1e-6  # the still follower ignores its moving neighbour
 
 
 def test_acceleration_mode_with_the_observer_rejects_drag_and_drift():

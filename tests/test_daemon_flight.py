@@ -142,7 +142,8 @@ async def test_pentagon_handshake_and_formation(port_plan, tmp_path):
     for s in summaries:
         lg = read_log(s["log"])
         assert len(lg) > 300 and lg.data["state"][-1] == "stopped"
-        assert set(lg.data["sp_kind"]) <= {"velocity", "none"}
+        leader = lg.header["role"] == "leader"
+        assert set(lg.data["sp_kind"]) <= ({"velocity", "position_velocity", "none"} if leader else {"velocity", "none"})
 
 
 class BlackHoleProxy:

@@ -160,10 +160,12 @@ async def test_acceleration_bearing_pd_and_sinusoid_reference(port_plan, tmp_pat
         flying = lg.data["state"] == "flying"
         assert flying.sum() > 0.5 * FLIGHT_S * TEST_RATE_HZ, (c.vehicle.id, flying.sum())  # one row per tick
         kinds = set(lg.data["sp_kind"][flying])
-        want = "velocity" if c.is_leader else FOLLOWER_MODES[c.vehicle.id][1]
+        # leaders: PX4's position hold on their reference (position + v0 feed-forward)
+        want = "position_velocity" if c.is_leader else FOLLOWER_MODES[c.vehicle.id][1]
         assert kinds == {want}, (c.vehicle.id, c.control.law, kinds)
         k = list(f.ids).index(c.vehicle.id)
-        share = float(np.mean(applied[:, k] == int(SetpointKind[want.upper()])))
+        sim_kind = "position" if want == "position_velocity" else want
+        share = float(np.mean(applied[:, k] == int(SetpointKind[sim_kind.upper()])))
         assert share > 0.9, (c.vehicle.id, want, share)
         assert (lg.header["law"], lg.header["setpoint"]) == (c.control.law, c.control.setpoint)
         assert lg.data["state"][-1] == "stopped"

@@ -55,6 +55,34 @@ def edge_errors(P: np.ndarray, edges: np.ndarray, g_star: np.ndarray) -> np.ndar
     return np.linalg.norm(g - g_star[None], axis=-1)
 
 
+def leader_floor(P: np.ndarray, edges: np.ndarray, g_star: np.ndarray, follower_idx: np.ndarray,
+                 mask: np.ndarray, every: int = 5) -> np.ndarray:
+    """The smallest follower-edge error any follower positions could reach with the leaders where
+    they truly are: min over followers of sum_mask |g - g*|, from the true followers' positions
+    (scipy), every ``every``-th sample (NaN between). The floor that PX4's estimate of the leaders
+    sets; no follower law can go below it."""
+    from scipy.optimize import minimize
+
+    out = np.full(P.shape[0], np.nan)
+    em = edges[mask]
+    gs = g_star[mask]
+    for k in range(0, P.shape[0], every):
+        if not np.all(np.isfinite(P[k])):
+            continue
+        base = P[k].copy()
+
+        def cost(x):
+            Q = base.copy()
+            Q[follower_idx] = x.reshape(-1, 3)
+            d = Q[em[:, 1]] - Q[em[:, 0]]
+            n = np.linalg.norm(d, axis=-1, keepdims=True)
+            return float(np.sum(np.sqrt(np.sum((d / np.maximum(n, 1e-9) - gs) ** 2, axis=-1) + 1e-12)))
+
+        res = minimize(cost, base[follower_idx].ravel(), method="Powell", options={"xtol": 1e-4, "ftol": 1e-6})
+        out[k] = min(res.fun, cost(base[follower_idx].ravel()))
+    return out
+
+
 def settle_time(t: np.ndarray, err: np.ndarray, threshold: float, window_s: float = 2.0) -> float | None:
     """First time the rolling median (``window_s``) of ``err`` is below ``threshold`` (None: never).
     A floor that the noise crosses now and then would make "stays below" meaningless."""
@@ -111,6 +139,10 @@ def trial_metrics(record: Path, formation_path: Path, ids: list, start_at: float
             out["min_separation_m"] = float(np.nanmin(sep)) if np.isfinite(sep).any() else None
             out["nominal_min_separation_m"] = nominal
             out["positions_truth"] = np.round(P, 3).tolist()
+            fidx = np.flatnonzero(~leaders)
+            floor = leader_floor(P, edges, g_star, fidx, follower_edge)
+            out["steady"]["truth"]["leader_floor_follower_edges"] = _med(floor[half])
+            out["series"]["truth"]["leader_floor"] = np.where(np.isfinite(floor), np.round(floor, 4), None).tolist()
     out["t_mission"] = np.round(tm, 2).tolist()
     out["daemon_events"] = _events(daemon_logs or [])
     return out

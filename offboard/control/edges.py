@@ -34,6 +34,7 @@ class EdgeSet:
     neighbour: np.ndarray
     g_star: np.ndarray
     range_star: np.ndarray | None = None  # (M,) desired distance of each edge (None: unknown)
+    to_leader: np.ndarray | None = None  # (M,) bool: the neighbour is a leader (None: unknown)
 
     def __post_init__(self) -> None:
         for name in ("agent_idx", "observer", "neighbour"):
@@ -58,6 +59,12 @@ class EdgeSet:
                 raise ValueError(f"EdgeSet.range_star: need ({self.observer.size},) positive finite distances")
             r.setflags(write=False)
             object.__setattr__(self, "range_star", r)
+        if self.to_leader is not None:
+            tl = np.array(self.to_leader, dtype=bool)
+            if tl.shape != (self.observer.size,):
+                raise ValueError(f"EdgeSet.to_leader: need ({self.observer.size},) booleans")
+            tl.setflags(write=False)
+            object.__setattr__(self, "to_leader", tl)
         # One-hot scatter matrix (na, M): S @ x sums edge rows into their observer's row.
         S = np.zeros((self.agent_idx.size, self.observer.size))
         S[self.observer, np.arange(self.observer.size)] = 1.0
@@ -94,7 +101,9 @@ class EdgeSet:
             ranges = ranges if np.all(np.isfinite(ranges)) and np.all(ranges > 0) else None
         except Exception:
             ranges = None
-        return cls(agent_idx, obs_a, nb_a, np.concatenate(gs) if gs else np.zeros((0, d)), ranges)
+        leaders = np.zeros(formation.n, bool)
+        leaders[np.asarray(formation.leader_idx, dtype=int)] = True
+        return cls(agent_idx, obs_a, nb_a, np.concatenate(gs) if gs else np.zeros((0, d)), ranges, leaders[nb_a])
 
     # ------------------------------------------------------------------ shapes
 

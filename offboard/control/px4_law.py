@@ -42,6 +42,9 @@ class PX4NDOController(_Base):
         self.differentiator = DirtyDerivative(gn.vdes_tau, self.shape)
         self.bearing_rate = DirtyDerivative(gn.rate_tau, self.batch_shape + (edges.m, edges.dim))
         self.inv_range = 1.0 / (edges.range_star if edges.range_star is not None else np.ones(edges.m))
+        # the drift observer reads only bearings to leaders (they move with v0): a neighbouring
+        # follower moving with us would hide our own motion and turn the term into positive feedback
+        self.observe_edge = (edges.to_leader if edges.to_leader is not None else np.ones(edges.m, bool))
         self.reset()
 
     def reset(self, v: np.ndarray | None = None) -> None:
@@ -65,17 +68,19 @@ class PX4NDOController(_Base):
     def _drift_from_bearing_rates(self, dt, g, ok, v, v0, g_dot) -> np.ndarray:
         """w_hat = true velocity (from the bearing rates) - reported velocity, low-passed alike.
 
-        g_ij' = P_gij (v_j - v_i) / rho_ij; with the neighbours moving at v0 this sums to
-        M (v0 - v_i), M = sum_j P_gij / rho_ij (rho: the desired ranges), so v_i = v0 - M^-1 sum g'."""
+        g_ij' = P_gij (v_j - v_i) / rho_ij; over the edges to leaders (moving at v0) this sums to
+        M (v0 - v_i), M = sum_j P_gij / rho_ij (rho: the desired ranges), so v_i = v0 - M^-1 sum g'.
+        Agents with fewer than 2 leader bearings get no drift estimate."""
         a = dt / (self.gains.rate_tau + dt)
         self.v_rep_f = v.copy() if self.v_rep_f is None else self.v_rep_f + a * (v - self.v_rep_f)
+        use = ok & self.observe_edge
         P = np.eye(g.shape[-1]) - g[..., :, None] * g[..., None, :]
-        w = np.where(ok, self.inv_range, 0.0)[..., None, None]
+        w = np.where(use, self.inv_range, 0.0)[..., None, None]
         M = np.einsum("am,...mij->...aij", self.edges._scatter, P * w)
-        rhs = self.edges.sum_per_agent(g_dot)
+        rhs = self.edges.sum_per_agent(np.where(use[..., None], g_dot, 0.0))
         M = M + 1e-3 * np.eye(g.shape[-1])
         v_true = v0 - np.linalg.solve(M, rhs[..., None])[..., 0]
-        enough = (self.edges.degree(ok) >= 2)[..., None]
+        enough = (self.edges.degree(use) >= 2)[..., None]
         w_hat = np.where(enough, v_true - self.v_rep_f, 0.0)
         self.w_hat, _ = saturate_norm(w_hat, self.gains.d_max)
         return self.w_hat
