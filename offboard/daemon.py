@@ -462,7 +462,8 @@ class Daemon:
                 # late catches up (saturated), so the leaders stay where the formation needs them
                 self.tracker = LeaderTracker(cfg.reference, np.asarray(p_start, float), cfg.control.leader_kp)
             p_ref = self.tracker.p_ref(tm)
-            if cfg.control.leader_setpoint == "position" and np.all(np.isfinite(p)) \
+            # the MAVSDK backend streams velocity setpoints only: its leaders fly the velocity law
+            if cfg.control.leader_setpoint == "position" and not self.mavsdk and np.all(np.isfinite(p)) \
                     and np.linalg.norm(p_ref - p) < LEADER_POSITION_RANGE_M:
                 sp = Setpoint("position_velocity", position=p_ref, velocity=np.asarray(v0, float))
             else:  # far from the reference (or asked): our saturated velocity law brings it back
