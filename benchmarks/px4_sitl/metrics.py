@@ -56,7 +56,7 @@ def edge_errors(P: np.ndarray, edges: np.ndarray, g_star: np.ndarray) -> np.ndar
 
 
 def leader_floor(P: np.ndarray, edges: np.ndarray, g_star: np.ndarray, follower_idx: np.ndarray,
-                 mask: np.ndarray, every: int = 5) -> np.ndarray:
+                 mask: np.ndarray, every: int = 5, formation=None) -> np.ndarray:
     """The smallest follower-edge error any follower positions could reach with the leaders where
     they truly are: min over followers of sum_mask |g - g*|, from the true followers' positions
     (scipy), every ``every``-th sample (NaN between). The floor that PX4's estimate of the leaders
@@ -78,8 +78,14 @@ def leader_floor(P: np.ndarray, edges: np.ndarray, g_star: np.ndarray, follower_
             n = np.linalg.norm(d, axis=-1, keepdims=True)
             return float(np.sum(np.sqrt(np.sum((d / np.maximum(n, 1e-9) - gs) ** 2, axis=-1) + 1e-12)))
 
-        res = minimize(cost, base[follower_idx].ravel(), method="Powell", options={"xtol": 1e-4, "ftol": 1e-6})
-        out[k] = min(res.fun, cost(base[follower_idx].ravel()))
+        starts = [base[follower_idx].ravel()]
+        if formation is not None:  # the followers' target for these leaders (least squares)
+            starts.append(formation.target(base[np.asarray(formation.leader_idx)])[follower_idx].ravel())
+        best = min(cost(x0) for x0 in starts)
+        for x0 in starts:
+            res = minimize(cost, x0, method="Powell", options={"xtol": 1e-4, "ftol": 1e-6})
+            best = min(best, float(res.fun))
+        out[k] = best
     return out
 
 
@@ -140,7 +146,7 @@ def trial_metrics(record: Path, formation_path: Path, ids: list, start_at: float
             out["nominal_min_separation_m"] = nominal
             out["positions_truth"] = np.round(P, 3).tolist()
             fidx = np.flatnonzero(~leaders)
-            floor = leader_floor(P, edges, g_star, fidx, follower_edge)
+            floor = leader_floor(P, edges, g_star, fidx, follower_edge, formation=f)
             out["steady"]["truth"]["leader_floor_follower_edges"] = _med(floor[half])
             out["series"]["truth"]["leader_floor"] = np.where(np.isfinite(floor), np.round(floor, 4), None).tolist()
     out["t_mission"] = np.round(tm, 2).tolist()

@@ -110,12 +110,16 @@ def plots(trials: list[dict], out: Path) -> list[Path]:
     colours = {n: plt.cm.tab10(k) for k, n in enumerate(names)}
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     for ax, source in zip(axes, ("estimate", "truth")):
-        for t in trials:
-            s = t["metrics"]["series"].get(source)
-            if not s:
+        for name in names:  # median over the trials of each law, band: 25-75 %
+            runs = [t for t in trials if t["law"]["name"] == name and t["metrics"]["series"].get(source)]
+            if not runs:
                 continue
-            ax.semilogy(t["metrics"]["t_mission"], np.maximum(s["follower_edges"], 1e-3), color=colours[t["law"]["name"]],
-                        alpha=0.6, lw=0.8, label=t["law"]["name"])
+            n = min(len(t["metrics"]["series"][source]["follower_edges"]) for t in runs)
+            E = np.array([np.asarray(t["metrics"]["series"][source]["follower_edges"][:n], float) for t in runs])
+            tm = np.asarray(runs[0]["metrics"]["t_mission"][:n])
+            lo, med, hi = np.nanpercentile(E, [25, 50, 75], axis=0)
+            ax.semilogy(tm, np.maximum(med, 1e-3), color=colours[name], lw=1.4, label=f"{name} (n={len(runs)})")
+            ax.fill_between(tm, np.maximum(lo, 1e-3), np.maximum(hi, 1e-3), color=colours[name], alpha=0.15, lw=0)
         ax.set_title(f"follower-edge bearing error, from {'PX4 estimate' if source == 'estimate' else 'SIH truth'}")
         ax.set_xlabel("mission time (s)")
         ax.grid(True, which="both", alpha=0.3)
@@ -179,6 +183,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "px4-sitl")
     p.add_argument("--px4-build", default=None, help="PX4 build folder or package (default $PX4_SITL_BUILD or shared)")
     p.add_argument("--report-only", action="store_true", help="rebuild table and plots from OUT/raw")
+    p.add_argument("--recompute", action="store_true", help="recompute every trial's metrics from its record")
     p.add_argument("--backend", choices=("px4", "sim"), default="px4",
                    help="px4: real PX4 SITL SIH (default); sim: the built-in simulator, same daemons, camera, metrics")
     p.add_argument("--attempts", type=int, default=3, help="tries per trial when a daemon fails (default 3)")
@@ -206,8 +211,10 @@ def main(argv=None) -> int:
     for law in laws:
         for f in sorted(x for x in raw.glob(f"{law}-*/trial.json") if ".failed" not in x.parent.name):
             t = json.loads(f.read_text())
-            if a.report_only and (f.parent / "record.csv").exists():  # metrics as defined now
+            stale = "leader_floor_follower_edges" not in t["metrics"]["steady"].get("truth", {})
+            if (a.recompute or stale) and (f.parent / "record.csv").exists():  # metrics as defined now
                 t["metrics"] = recompute(t, f.parent)
+                f.write_text(json.dumps(t, indent=1, default=float))
             trials.append(t)
     if not trials:
         print("no trials", file=sys.stderr)

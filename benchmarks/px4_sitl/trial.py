@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -200,6 +201,7 @@ def run_trial(setup: dict, law: dict, out: Path, *, duration: float, lead: float
             if p.poll() is None:
                 p.kill()
         swarm.stop()
+        shutil.rmtree(out / "px4" / "px4", ignore_errors=True)  # the unpacked package; PX4's logs stay
     summaries = []
     for p in cfg_paths:
         lines = (out / f"{p.stem}.out").read_text(errors="replace").strip().splitlines()
