@@ -142,7 +142,8 @@ class SihSwarm:
             if not index_is_free(i):
                 raise SitlError(f"PX4 instance index {i} is taken on this machine (/tmp/px4_lock-{i}); "
                                 f"choose another first index")
-        build = unpack(self.build, self.rundir)
+        self.rundir = Path(self.rundir).resolve()
+        build = unpack(Path(self.build).resolve(), self.rundir)
         t0 = time.monotonic()
         for k, (north, east) in enumerate(self.homes_ne):
             i = self.first + k

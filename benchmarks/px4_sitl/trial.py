@@ -120,6 +120,7 @@ class SimSwarm:
 def run_trial(setup: dict, law: dict, out: Path, *, duration: float, lead: float, first: int | None,
               build: Path | None, camera_args: list[str], seed: int | None, host_network: bool = False,
               backend: str = "px4") -> dict:
+    out = Path(out).resolve()  # PX4 runs from its own working folder: every path absolute
     out.mkdir(parents=True, exist_ok=True)
     formation = (ROOT / setup["formation"]).resolve()
     homes = [tuple(h) for h in setup["homes"]]
