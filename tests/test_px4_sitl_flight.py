@@ -24,6 +24,10 @@ def _skip_reason():
         return why
     if os.geteuid() != 0:
         return "flying PX4 SITL in a private network namespace needs root (unshare CLONE_NEWNET)"
+    probe = subprocess.run([sys.executable, "-c", "from offboard import px4_sitl; px4_sitl.enter_private_network()"],
+                           capture_output=True, text=True, cwd=ROOT, timeout=30)
+    if probe.returncode != 0:
+        return f"cannot make a private network namespace here: {(probe.stderr.strip().splitlines() or ['?'])[-1]}"
     if px4_sitl.free_first_index(3) is None:
         return "no 3 free PX4 instance indices (/tmp/px4_lock-0..9 held by other PX4 processes)"
     return None
