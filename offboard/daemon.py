@@ -465,19 +465,17 @@ class Daemon:
             # the MAVSDK backend streams velocity setpoints only: its leaders fly the velocity law
             if cfg.control.leader_setpoint == "position" and not self.mavsdk and np.all(np.isfinite(p)) \
                     and np.linalg.norm(p_ref - p) < LEADER_POSITION_RANGE_M:
-                sp = Setpoint("position_velocity", position=p_ref, velocity=np.asarray(v0, float))
+                sp = Setpoint.pos_vel(p_ref, v0)
             else:  # far from the reference (or asked): our saturated velocity law brings it back
                 sp = Setpoint.vel(self.tracker.velocity_setpoint(tm, p))
         else:
-            extra = {"age": snap.age[self._edge_slot]} if getattr(self.ctrl, "accepts_age", False) else {}
-            u = np.asarray(self.ctrl.step(dt, g, valid, v[None], v0[None], v0_dot[None], **extra))[0]
+            u = np.asarray(self.ctrl.step(dt, g, valid, v[None], v0[None], v0_dot[None],
+                                          age=snap.age[self._edge_slot]))[0]
             ehat = np.asarray(getattr(self.ctrl, "E_hat", np.full((1, 3), np.nan)))[0]
             if cfg.control.setpoint == "acceleration":
                 sp = Setpoint.acc(u)
-            elif cfg.control.law == "ndo_backstepping":
-                alpha = np.asarray(self.ctrl.alpha)[0]
-                sp = Setpoint.vel(v0 + alpha)
-            elif hasattr(self.ctrl, "velocity_command"):  # a velocity-level law
+            elif hasattr(self.ctrl, "velocity_command"):  # ndo_backstepping: v0 + alpha; ndo_px4, bearing_plain
+                alpha = np.asarray(self.ctrl.alpha)[0] if hasattr(self.ctrl, "alpha") else None
                 sp = Setpoint.vel(np.asarray(self.ctrl.velocity_command)[0])
             else:  # bearing_pd has no virtual velocity: integrate its acceleration into a command
                 if self._v_cmd is None:

@@ -18,7 +18,6 @@ import os
 import shutil
 import subprocess
 import tarfile
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -209,6 +208,3 @@ class SihSwarm:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-
-def make_rundir(prefix: str = "sih-run.") -> Path:
-    return Path(tempfile.mkdtemp(prefix=prefix))

@@ -84,6 +84,11 @@ class Setpoint:
     def pos(p) -> "Setpoint":
         return Setpoint("position", position=np.asarray(p, float).reshape(3))
 
+    @staticmethod
+    def pos_vel(p, v) -> "Setpoint":
+        return Setpoint("position_velocity", position=np.asarray(p, float).reshape(3),
+                        velocity=np.asarray(v, float).reshape(3))
+
     def vector(self) -> np.ndarray:
         """The setpoint's main vector (what the log records)."""
         if self.kind == "velocity":

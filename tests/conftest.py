@@ -1,3 +1,4 @@
+import asyncio
 import os
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -11,3 +12,12 @@ from offboard.ports import PortPlan, find_free_offset
 def port_plan() -> PortPlan:
     """A port plan on free ports (never assumes 14540 is free)."""
     return PortPlan(find_free_offset(32))
+
+
+async def full_frame(src, n_expected, timeout=3.0):
+    """The first frame that holds all ``n_expected`` bearings (earlier frames may predate telemetry)."""
+    async def first():
+        async for frame in src:
+            if len(frame) == n_expected:
+                return frame
+    return await asyncio.wait_for(first(), timeout)

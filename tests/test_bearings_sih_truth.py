@@ -24,6 +24,7 @@ from offboard.bearings.sih_truth import other_v2_frame
 from offboard.bearings.virtual_camera import GeoReference, SampleRecorder, SitlVirtualCamera, port_ranges
 from offboard.formation_file import load_formation
 from offboard.ports import udp_port_free
+from conftest import full_frame
 
 REF = GeoReference(47.397742, 8.545594, 488.0)
 
@@ -107,14 +108,6 @@ async def wait_for(cond, timeout=2.0):
         if time.monotonic() > t_end:
             raise TimeoutError
         await asyncio.sleep(0.01)
-
-
-async def full_frame(src, n_expected, timeout=3.0):
-    async def first():
-        async for frame in src:
-            if len(frame) == n_expected:
-                return frame
-    return await asyncio.wait_for(first(), timeout)
 
 
 async def test_truth_mode_bearings_follow_truth_not_estimate(port_plan, square):

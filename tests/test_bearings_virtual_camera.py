@@ -17,6 +17,7 @@ from offboard.bearings import attitude as att
 from offboard.bearings.camera_model import CameraParams
 from offboard.bearings.virtual_camera import GeoReference, SitlVirtualCamera
 from offboard.formation_file import load_formation
+from conftest import full_frame
 
 REF = GeoReference(47.397742, 8.545594, 488.0)
 
@@ -61,15 +62,6 @@ class Vehicles:
     def close(self):
         for s in self.socks:
             s.close()
-
-
-async def full_frame(src, n_expected, timeout=3.0):
-    """The first frame that holds all ``n_expected`` bearings (earlier frames may predate telemetry)."""
-    async def first():
-        async for frame in src:
-            if len(frame) == n_expected:
-                return frame
-    return await asyncio.wait_for(first(), timeout)
 
 
 def assert_true_geometry(f, p, q, frame_ms, tol=1e-3):

@@ -81,10 +81,13 @@ def test_bearing_rates_give_the_true_velocity():
 
 def test_acceleration_mode_with_the_observer_rejects_drag_and_drift():
     px4 = fly("ndo_px4", {"k1": 3.0, "ki": 0.6, "k2": 2.0}, DRIFT, setpoint="acceleration")
-    no_obs = fly("ndo_px4", {"k1": 3.0, "ki": 0.6, "k2": 2.0, "use_observer": False}, DRIFT,
-                 setpoint="acceleration")
     assert np.median(px4[-500:]) < 0.05
-    assert np.all(np.isfinite(no_obs))
+    # without the integral and the drift observer, the sinh observer alone still takes out part of
+    # SIH's drag: measured 0.44 m with it, 0.59 m without
+    bare = {"k1": 3.0, "ki": 0.0, "kw": 0.0, "k2": 2.0}
+    with_obs = fly("ndo_px4", bare, DRIFT, setpoint="acceleration")
+    without = fly("ndo_px4", dict(bare, use_observer=False), DRIFT, setpoint="acceleration")
+    assert np.median(with_obs[-500:]) < 0.85 * np.median(without[-500:])
 
 
 def test_limits_and_invalid_bearings():

@@ -3,6 +3,7 @@
 reason, where no PX4 build is available ($PX4_SITL_BUILD, or ../shared/px4-sitl/ beside the
 checkout) or a private network namespace cannot be made (needs root)."""
 
+import functools
 import json
 import os
 import subprocess
@@ -18,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 MISSION_S = 35.0
 
 
-def _skip_reason():
+@functools.lru_cache(maxsize=None)
+def _skip_reason():  # probed once per session
     why = px4_sitl.why_unavailable()
     if why:
         return why

@@ -11,7 +11,6 @@ mission time at which the 2 s rolling median of the truth follower-edge error is
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 
 import numpy as np
@@ -171,6 +170,3 @@ def _events(paths: list) -> dict:
                              "handshake": text.count("->handshake")}
     return out
 
-
-def nan_to_none(x):
-    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x

@@ -22,6 +22,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
+sys.path[:0] = [str(HERE), str(ROOT)]  # metrics.py beside this file; the offboard package
 DEFAULT_LAWS = "plain_velocity,plain_acceleration,paper_velocity,paper_acceleration,px4_velocity"
 
 
@@ -41,10 +42,11 @@ def summarise(trials: list[dict]) -> dict:
     out = {}
     for name, ts in by_law.items():
         m = [t["metrics"] for t in ts]
-        events = [sum(v.get(k, 0) for v in t["metrics"]["daemon_events"].values() if isinstance(v, dict))
-                  for t in ts for k in ("link_lost",)]
-        holds = [sum(v.get("hold_bearings", 0) for v in t["metrics"]["daemon_events"].values() if isinstance(v, dict))
-                 for t in ts]
+        def count(t, what):
+            return sum(v.get(what, 0) for v in t["metrics"]["daemon_events"].values() if isinstance(v, dict))
+
+        events = [count(t, "link_lost") for t in ts]
+        holds = [count(t, "hold_bearings") for t in ts]
         out[name] = {
             "trials": len(ts),
             "law": ts[0]["law"],
@@ -147,8 +149,6 @@ def plots(trials: list[dict], out: Path) -> list[Path]:
 
 
 def recompute(t: dict, d: Path) -> dict:
-    sys.path.insert(0, str(HERE))
-    sys.path.insert(0, str(ROOT))
     from metrics import trial_metrics
 
     logs = sorted((d / "logs").glob("drone*.csv"))

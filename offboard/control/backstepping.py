@@ -54,6 +54,16 @@ class _Base:
             valid = np.broadcast_to(np.asarray(valid, bool), self.batch_shape + (self.edges.m,))
         return self.edges.sanitize(g, valid)
 
+    def _begin(self, dt: float, g, valid) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The start of every bearing law's step: dt checked, bearings sanitised, and the per-edge
+        restart mask (..., M, 1) of edges whose validity changed since the last step (None at first)."""
+        if not dt > 0:
+            raise ValueError(f"dt: must be > 0, got {dt!r}")
+        g, ok = self._bearings(g, valid)
+        restart = None if getattr(self, "_last_valid", None) is None else (ok != self._last_valid)[..., None]
+        self._last_valid = ok
+        return g, ok, restart
+
 
 class NDOBacksteppingController(_Base):
     """Discrete-time NDO backstepping controller for the agents of ``edges``.
@@ -81,7 +91,7 @@ class NDOBacksteppingController(_Base):
         self.differentiator.reset()
         self._last_valid: np.ndarray | None = None
         z = np.zeros(self.shape)
-        self.alpha = self.alphadot = self.s = self.u = self.u_law = self.u_filtered = z
+        self.alpha = self.alphadot = self.s = self.u = self.u_law = self.u_filtered = self.velocity_command = z
         self.E_hat, self.v_hat = self.observer.E_hat, self.observer.v_hat
         self.saturated = self.alpha_saturated = np.zeros(self.shape[:-1], bool)
         self.n_valid = np.zeros(self.shape[:-1], int)
@@ -113,8 +123,10 @@ class NDOBacksteppingController(_Base):
         alpha, _ = saturate_norm(self.gains.k1 * bearing_term(self.edges, g, ok), self.gains.max_speed)
         return alpha
 
-    def step(self, dt: float, g, valid, v, v0, v0_dot, alphadot_exact=None) -> np.ndarray:
-        """One control period: bearings at time t -> acceleration command u (..., na, d)."""
+    def step(self, dt: float, g, valid, v, v0, v0_dot, alphadot_exact=None, age=None) -> np.ndarray:
+        """One control period: bearings at time t -> acceleration command u (..., na, d);
+        ``velocity_command`` = v0 + alpha (the velocity-mode setpoint). ``age`` is accepted for a
+        uniform interface and unused."""
         if not dt > 0:
             raise ValueError(f"dt: must be > 0, got {dt!r}")
         gn = self.gains
@@ -147,6 +159,7 @@ class NDOBacksteppingController(_Base):
             self._repair_observer(v)
 
         self.alpha, self.alphadot, self.s, self.u_law, self.u, self.u_filtered = alpha, alphadot, s, u_law, u, u_f
+        self.velocity_command = v0 + alpha
         self.E_hat, self.v_hat = E_hat, v_hat
         self.n_valid = self.edges.degree(ok)
         return u

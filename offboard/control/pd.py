@@ -40,14 +40,10 @@ class BearingOnlyPD(_Base):
             return [f"gdot_tau = {self.gains.gdot_tau:g} s is shorter than dt = {dt:g} s: the derivative rings"]
         return []
 
-    def step(self, dt: float, g, valid, v=None, v0=None, v0_dot=None) -> np.ndarray:
-        """Bearings at time t -> acceleration command u (..., na, d). ``v``, ``v0`` are unused."""
-        if not dt > 0:
-            raise ValueError(f"dt: must be > 0, got {dt!r}")
+    def step(self, dt: float, g, valid, v=None, v0=None, v0_dot=None, age=None) -> np.ndarray:
+        """Bearings at time t -> acceleration command u (..., na, d). ``v``, ``v0``, ``age`` are unused."""
         gn = self.gains
-        g, ok = self._bearings(g, valid)
-        restart = None if self._last_valid is None else (ok != self._last_valid)[..., None]
-        self._last_valid = ok
+        g, ok, restart = self._begin(dt, g, valid)
         g_dot = self.differentiator.step(dt, g, restart)
         mask = ok[..., None]
         err = np.where(mask, g - self.edges.g_star, 0.0)

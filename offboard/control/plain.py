@@ -33,11 +33,10 @@ class BearingPlain(_Base):
     def rate_problems(self, dt: float) -> list[str]:
         return []
 
-    def step(self, dt: float, g, valid, v=None, v0=None, v0_dot=None) -> np.ndarray:
-        if not dt > 0:
-            raise ValueError(f"dt: must be > 0, got {dt!r}")
+    def step(self, dt: float, g, valid, v=None, v0=None, v0_dot=None, age=None) -> np.ndarray:
+        """Bearings at time t -> u (..., na, d) and ``velocity_command``; ``age`` is unused."""
         gn = self.gains
-        g, ok = self._bearings(g, valid)
+        g, ok, _ = self._begin(dt, g, valid)
         v0 = np.zeros(self.shape) if v0 is None else self._agent_array(v0, "v0")
         v_des, _ = saturate_norm(v0 + gn.k * bearing_term(self.edges, g, ok), gn.max_speed)
         u = np.zeros(self.shape) if v is None else gn.kv * (v_des - self._agent_array(v, "v"))

@@ -85,27 +85,18 @@ class PX4NDOController(_Base):
         self.w_hat, _ = saturate_norm(w_hat, self.gains.d_max)
         return self.w_hat
 
-    def forget_disturbance(self) -> None:
-        self.d_hat = np.zeros(self.shape)
-
     def rate_problems(self, dt: float) -> list[str]:
         out = []
         if self.gains.vdes_tau < dt:
             out.append(f"vdes_tau = {self.gains.vdes_tau:g} s is shorter than dt = {dt:g} s: the derivative rings")
         return out
 
-    accepts_age = True  # step(..., age=) predicts each bearing over its age
-
     def step(self, dt: float, g, valid, v, v0, v0_dot=None, age=None) -> np.ndarray:
         """Bearings and the reported velocity at t -> acceleration u; ``velocity_command`` is the
         velocity-mode setpoint. ``age`` (..., M) s: how old each bearing is; the bearing is then
         predicted to now (+ ``predict_ahead_s``) with its measured rate."""
-        if not dt > 0:
-            raise ValueError(f"dt: must be > 0, got {dt!r}")
         gn = self.gains
-        g, ok = self._bearings(g, valid)
-        restart = None if self._last_valid is None else (ok != self._last_valid)[..., None]
-        self._last_valid = ok
+        g, ok, restart = self._begin(dt, g, valid)
         self.g_dot = np.where(ok[..., None], self.bearing_rate.step(dt, g, restart), 0.0)
         horizon = gn.predict_ahead_s
         if age is not None:

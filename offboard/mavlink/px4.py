@@ -152,8 +152,8 @@ class VehicleState:
     def update(self, msg) -> None:
         name = msg.get_type()
         t = rx_time(msg)
-        if t == t:
-            self.rx_time = t if not self.rx_time > t else self.rx_time
+        if t == t and not self.rx_time >= t:  # NaN-safe max
+            self.rx_time = t
         if name == "HEARTBEAT":
             self.custom_mode, self.base_mode = msg.custom_mode, msg.base_mode
             self.mode = mode_name(msg.custom_mode)
