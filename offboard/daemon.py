@@ -448,7 +448,11 @@ class Daemon:
         if mode == Mode.WAIT_START:
             if cfg.is_leader and cfg.reference_config.start_position is not None:
                 target = np.asarray(cfg.reference_config.start_position, float)
-                sp = Setpoint.vel(cfg.control.leader_kp * (target - p))
+                if cfg.control.leader_setpoint == "position" and not self.mavsdk and np.all(np.isfinite(p)) \
+                        and np.linalg.norm(target - p) < LEADER_POSITION_RANGE_M:
+                    sp = Setpoint.pos_vel(target, np.zeros(3))  # PX4's position loop holds the start
+                else:
+                    sp = Setpoint.vel(cfg.control.leader_kp * (target - p))
             else:
                 sp = self.envelope.hold(self.hold_point if self.hold_point is not None else p, p)
         elif mode == Mode.HOLD_BEARINGS:
