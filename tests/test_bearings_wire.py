@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from offboard.bearings import BearingMeasurement, UdpBearingSource, WireError, decode, decode_frame, encode
-from offboard.bearings.wire import MAX_DATAGRAM, encode_measurements
+from offboard.core.bearing_wire import MAX_DATAGRAM, encode_measurements
 
 
 def test_encode_decode_round_trip():

@@ -16,8 +16,8 @@ import asyncio
 from collections import Counter
 from typing import AsyncIterator, Protocol, runtime_checkable
 
-from .measurement import BearingMeasurement
-from .wire import MAX_DATAGRAM, WireError, decode_frame
+from ..core.measurement import BearingMeasurement
+from ..core.bearing_wire import MAX_DATAGRAM, WireError, decode_frame
 
 _CLOSED = object()
 
