@@ -1,0 +1,110 @@
+"""The one setpoint type: what the control side asks the autopilot for. Pure, no I/O.
+
+Vectors are local NED (m, m/s, m/s^2), ``(3,)`` float arrays or None where unused; ``yaw`` rad,
+``yaw_rate`` rad/s. Building one never raises (the safety envelope takes a non-finite setpoint
+and replaces it by a hold); ``check()`` raises ``SetpointError`` for one that must not be sent,
+and every sender calls it before anything reaches a wire. The PX4 type masks and the MAVLink
+encoding live in ``offboard/mavlink/setpoints.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+KINDS = ("velocity", "acceleration", "position", "position_velocity")
+FRAMES = ("local_ned", "body_ned")
+_NEEDS = {"velocity": ("velocity",), "acceleration": ("acceleration",), "position": ("position",),
+          "position_velocity": ("position", "velocity")}
+
+
+class SetpointError(ValueError):
+    """A setpoint that must not be sent (non-finite value, bad frame or combination)."""
+
+
+def vec3(name: str, v) -> np.ndarray:
+    """``v`` as a finite (3,) float array; SetpointError naming ``name`` otherwise."""
+    try:
+        x = np.array([float(c) for c in v], float)
+    except (TypeError, ValueError):
+        raise SetpointError(f"setpoint {name}: expected 3 numbers, got {v!r}") from None
+    if x.shape != (3,):
+        raise SetpointError(f"setpoint {name}: expected 3 components, got {x.size}")
+    if not np.all(np.isfinite(x)):
+        raise SetpointError(f"setpoint {name}: non-finite value {tuple(x.tolist())}")
+    return x
+
+
+def _scalar(name: str, v) -> None:
+    if v is not None and not math.isfinite(float(v)):
+        raise SetpointError(f"setpoint {name}: non-finite value {float(v)}")
+
+
+def _arr(v) -> np.ndarray:
+    return np.asarray(v, float).reshape(3)
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """One setpoint: ``kind`` in KINDS; build with ``vel``/``acc``/``pos``/``pos_vel``."""
+
+    kind: str
+    position: np.ndarray | None = None
+    velocity: np.ndarray | None = None
+    acceleration: np.ndarray | None = None
+    yaw: float | None = None
+    yaw_rate: float | None = None
+    frame: str = "local_ned"
+
+    @staticmethod
+    def vel(v, **kw) -> Setpoint:
+        return Setpoint("velocity", velocity=_arr(v), **kw)
+
+    @staticmethod
+    def acc(a, **kw) -> Setpoint:
+        return Setpoint("acceleration", acceleration=_arr(a), **kw)
+
+    @staticmethod
+    def pos(p, **kw) -> Setpoint:
+        return Setpoint("position", position=_arr(p), **kw)
+
+    @staticmethod
+    def pos_vel(p, v, **kw) -> Setpoint:
+        return Setpoint("position_velocity", position=_arr(p), velocity=_arr(v), **kw)
+
+    def vector(self) -> np.ndarray:
+        """The setpoint's main vector (what the flight log records)."""
+        if self.kind == "velocity":
+            return self.velocity
+        if self.kind == "acceleration":
+            return self.acceleration
+        return self.position
+
+    def finite(self) -> bool:
+        vs = [x for x in (self.position, self.velocity, self.acceleration) if x is not None]
+        return bool(vs) and all(np.asarray(x).shape == (3,) and np.all(np.isfinite(x)) for x in vs)
+
+    @property
+    def yaw_usage(self) -> str | None:
+        return "yaw" if self.yaw is not None else "yaw_rate" if self.yaw_rate is not None else None
+
+    def check(self) -> Setpoint:
+        """Raise SetpointError unless the kind is known, its vectors are given and every value
+        is finite, at most one of yaw/yaw_rate is set and the frame is known; returns self."""
+        if self.kind not in KINDS:
+            raise SetpointError(f"setpoint kind {self.kind!r}: not one of {', '.join(KINDS)}")
+        for name in _NEEDS[self.kind]:
+            if getattr(self, name) is None:
+                raise SetpointError(f"setpoint {self.kind}: {name} missing")
+        for name in ("position", "velocity", "acceleration"):
+            if getattr(self, name) is not None:
+                vec3(name, getattr(self, name))
+        _scalar("yaw", self.yaw)
+        _scalar("yaw_rate", self.yaw_rate)
+        if self.yaw is not None and self.yaw_rate is not None:
+            raise SetpointError("setpoint: give yaw or yaw_rate, not both")
+        if self.frame not in FRAMES:
+            raise SetpointError(f"setpoint frame {self.frame!r}: PX4 takes only {', '.join(FRAMES)}")
+        return self
