@@ -1,47 +1,16 @@
-"""Port plan of a simulated swarm, and finding a free base offset so runs never collide."""
+"""Finding a free base-port offset for a simulated swarm, so runs never collide (binds UDP
+sockets to probe). The port plans themselves are offboard.core.ports."""
 
 from __future__ import annotations
 
 import random
 import socket
-from dataclasses import dataclass
 
-OFFBOARD_VEHICLE_BASE = 14580  # vehicle binds 14580+k (PX4 SITL)
-OFFBOARD_CLIENT_BASE = 14540  # vehicle sends to 14540+k; the daemon listens here
-GCS_VEHICLE_BASE = 18570  # vehicle binds 18570+k
-GCS_PORT = 14550  # every vehicle sends its GCS link here
-CAMERA_BASE = 15540  # simulated camera of vehicle k sends bearings to 15540+k
-TRUTH_BASE = 19410  # SIH display link: vehicle k sends its truth (HIL_STATE_QUATERNION) to 19410+k
-
-
-@dataclass(frozen=True)
-class PortPlan:
-    offset: int = 0
-
-    def vehicle_offboard(self, k: int) -> int:
-        return OFFBOARD_VEHICLE_BASE + self.offset + k
-
-    def client_offboard(self, k: int) -> int:
-        return OFFBOARD_CLIENT_BASE + self.offset + k
-
-    def vehicle_gcs(self, k: int) -> int:
-        return GCS_VEHICLE_BASE + self.offset + k
-
-    def gcs(self) -> int:
-        return GCS_PORT + self.offset
-
-    def camera(self, k: int) -> int:
-        return CAMERA_BASE + self.offset + k
-
-    def truth(self, k: int) -> int:
-        return TRUTH_BASE + self.offset + k
-
-    def all_ports(self, n: int) -> list[int]:
-        out = [self.gcs()]
-        for k in range(n):
-            out += [self.vehicle_offboard(k), self.client_offboard(k), self.vehicle_gcs(k), self.camera(k),
-                    self.truth(k)]
-        return out
+# moved to offboard.core.ports (issue 10); shim removed in the final pass
+from offboard.core.ports import *  # noqa: F401,F403
+from offboard.core.ports import (  # noqa: F401
+    CAMERA_BASE, GCS_PORT, GCS_VEHICLE_BASE, OFFBOARD_CLIENT_BASE, OFFBOARD_VEHICLE_BASE, TRUTH_BASE,
+    CustomPortPlan, PortPlan)
 
 
 def udp_port_free(port: int, host: str = "127.0.0.1") -> bool:

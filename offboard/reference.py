@@ -20,7 +20,8 @@ from functools import cached_property
 
 import numpy as np
 
-from .sim.motion import LeaderVelocity  # the one implementation of v0(t) and its integral
+from .core.motion import LeaderVelocity  # the one implementation of v0(t) and its integral
+from .core.rotation import ENU_TO_NED  # noqa: F401  (re-exported: offboard.config reads it here)
 
 PROFILES = ("static", "constant", "sinusoid")
 
@@ -72,9 +73,6 @@ class Reference:
         R = np.asarray(R, float)
         tup = lambda x: tuple(float(y) for y in R @ np.asarray(x, float))  # noqa: E731
         return Reference(self.profile, tup(self.velocity), tup(self.amplitude), self.period_s)
-
-
-ENU_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
 @dataclass(frozen=True)

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offboard.bearings.camera_model import CameraModel, perturb  # noqa: F401  (perturb re-exported)
-from offboard.bearings.camera_model import CameraParams as ModelParams
-from offboard.bearings.wire import encode
+from offboard.core.camera_model import CameraModel, perturb  # noqa: F401  (perturb re-exported)
+from offboard.core.camera_model import CameraParams as ModelParams
+from offboard.core.bearing_wire import encode
 from offboard.formation import Formation
 
 

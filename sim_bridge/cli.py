@@ -65,7 +65,7 @@ def port_table(sim) -> str:
 
 async def _main(args) -> int:
     from offboard.formation_file import load_formation
-    from offboard.ports import PortPlan
+    from offboard.core.ports import PortPlan
     from sim_bridge.server import SimBridge
     from sim_bridge.world import WorldConfig, load_world
 

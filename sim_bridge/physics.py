@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from offboard.bearings.attitude import to_dcm
+from offboard.core.rotation import to_dcm
 
 G = 9.80665  # m/s^2, +z (down) in NED
 PLANT_ACC_MAX = 100.0  # m/s^2 per axis: plant accelerations are clipped (non-finite -> the thrust alone)

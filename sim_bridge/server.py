@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from offboard.bearings.attitude import to_dcm
-from offboard.ports import PortPlan
+from offboard.core.rotation import to_dcm
+from offboard.core.ports import PortPlan
 from sim_bridge import telemetry as tm
 from sim_bridge.params import ParamTable
 from sim_bridge.px4 import (

@@ -18,8 +18,8 @@ from functools import cached_property
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from offboard.bearings.attitude import to_dcm
-from offboard.geodesy import GeoReference
+from offboard.core.rotation import to_dcm
+from offboard.core.geodesy import GeoReference
 from sim_bridge.wire import FrameEncoder
 
 HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 30, 31

@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from offboard.formation import Formation, FormationError
-from offboard.geodesy import GeoReference
+from offboard.core.geodesy import GeoReference
 from offboard.yamlfile import ConfigError, LocatedYaml
 from sim_bridge.camera import CameraParams
 from sim_bridge.estimator import DelayParams, EstimateParams
@@ -242,7 +242,7 @@ class WorldConfig:
     def plants(self) -> list:
         """Plant objects per vehicle (None = nominal); identical specs share one plant object, so
         the physics evaluates them in one vectorised call."""
-        from offboard.sim.plants import build_plant
+        from offboard.core.plants import build_plant
         built: dict[str, object] = {}
         out = []
         for k, spec in enumerate(self.plant_specs):
@@ -519,7 +519,7 @@ def _load(path, formation: Formation) -> WorldConfig:
     camera = _params(y, "camera", data.get("camera"), CameraParams, CameraParams())
     wind = _params(y, "wind", data.get("wind"), WindParams, WindParams())
     # plants: followers get `plant`, `plants` overrides per agent
-    from offboard.sim.plants import build_plant
+    from offboard.core.plants import build_plant
 
     def check_3d(plant, fld: str) -> None:
         # the simulator's state is 3D NED: a 2-vector step disturbance would fail mid-flight

@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from offboard.bearings import attitude as att
-from offboard.bearings.attitude import AttitudeHistory
+from offboard.core import rotation as att
+from offboard.core.rotation import AttitudeHistory
 
 
 def test_yaw_90_maps_body_forward_to_east():
@@ -73,3 +73,11 @@ def test_history_ring_wraps_and_rejects_bad_samples():
     assert h.rejected == 3 and h.latest()[0] == 9.0
     assert h.add(12.0, [2.0, 0.0, 0.0, 0.0])  # normalised on the way in
     np.testing.assert_allclose(h.latest()[1], att.IDENTITY)
+
+
+def test_enu_to_ned_swaps_and_flips_and_is_its_own_inverse():
+    v = np.array([[1.0, 2.0, 3.0], [-4.0, 0.5, -6.0]])
+    ned = att.enu_to_ned(v)
+    assert ned.tolist() == [[2.0, 1.0, -3.0], [0.5, -4.0, 6.0]]
+    assert np.array_equal(att.ned_to_enu(ned), v)
+    assert np.array_equal(att.ENU_TO_NED @ v.T, ned.T)

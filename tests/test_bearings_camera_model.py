@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from offboard import formation as fm
-from offboard.bearings import attitude as att
-from offboard.bearings.camera_model import CameraModel, CameraParams, tangent_basis
+from offboard.core import rotation as att
+from offboard.core.camera_model import CameraModel, CameraParams, tangent_basis
 from offboard.formation_file import load_formation
 
 

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from offboard.geodesy import EARTH_RADIUS_M, GeoReference
+from offboard.core.geodesy import EARTH_RADIUS_M, GeoReference
 from sim_bridge.world import geodetic_to_ned, ned_to_geodetic
 
 

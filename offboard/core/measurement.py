@@ -9,7 +9,8 @@ import numpy as np
 FRAMES = ("frd", "ned")  # body FRD (camera rigidly on the body) or local NED
 # Reason codes of BearingMeasurement.check(), in the order they are tested.
 PROBLEM_CODES = ("bad_frame", "bad_shape", "nan", "zero", "non_unit", "bad_timestamp", "bad_sigma",
-                 "bad_covariance", "self_bearing")
+                 "bad_covariance", "bad_predicted", "self_bearing")
+COV_SYMMETRY_TOL = 1e-9  # |c01 - c10| allowed, relative to the largest entry
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,6 +58,24 @@ class BearingMeasurement:
             c = np.asarray(self.covariance, dtype=float)
             if c.shape != (2, 2) or not np.all(np.isfinite(c)):
                 return "bad_covariance", "covariance must be a finite 2x2 matrix"
+            why = covariance_problem(c)
+            if why:
+                return "bad_covariance", why
+        if not isinstance(self.predicted, (bool, np.bool_)):
+            return "bad_predicted", f"predicted must be a boolean, got {self.predicted!r}"
         if self.observer == self.neighbour:
             return "self_bearing", "observer and neighbour are the same vehicle"
         return None
+
+
+def covariance_problem(c: np.ndarray) -> str | None:
+    """Why a finite 2x2 matrix is not a covariance (symmetric positive semi-definite), or None.
+    A 2x2 symmetric matrix is PSD iff both diagonal entries and the determinant are >= 0."""
+    scale = float(np.max(np.abs(c)))
+    if abs(c[0, 1] - c[1, 0]) > COV_SYMMETRY_TOL * scale:
+        return f"covariance is not symmetric ({c[0, 1]:.3g} vs {c[1, 0]:.3g})"
+    off = 0.5 * (c[0, 1] + c[1, 0])
+    det = c[0, 0] * c[1, 1] - off * off
+    if c[0, 0] < 0 or c[1, 1] < 0 or det < -1e-12 * scale * scale:
+        return f"covariance is not positive semi-definite (diagonal {c[0, 0]:.3g}, {c[1, 1]:.3g}, determinant {det:.3g})"
+    return None

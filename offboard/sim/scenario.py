@@ -34,8 +34,8 @@ import numpy as np
 from ..formation import Formation, FormationError
 from ..formation_file import load_formation
 from ..yamlfile import ConfigError, LocatedYaml
-from .motion import LeaderVelocity
-from .plants import Plant, build_plant
+from ..core.motion import LeaderVelocity
+from ..core.plants import Plant, build_plant
 
 LAWS = ("ndo_backstepping", "bearing_pd")
 TOP_KEYS = {"name", "description", "figure", "formation", "leaders", "followers", "plant", "laws",
