@@ -33,15 +33,15 @@ from offboard.core.rotation import to_dcm
 from offboard.core.ports import PortPlan
 from sim_bridge import telemetry as tm
 from sim_bridge.params import ParamTable
-from sim_bridge.px4 import (
+from sim_bridge.commander import (
     ACCEPTED,
     DENIED,
     FAILED,
-    Px4Vehicle,
+    Commander,
     Setpoint,
     decode_setpoint,
 )
-from sim_bridge.wire import decode_set_position_target_local_ned
+from sim_bridge.framing import decode_set_position_target_local_ned
 
 log = logging.getLogger("sim_bridge.server")
 
@@ -378,7 +378,7 @@ class SimBridge:
                 self.parts.set_limits(**{PARAM_TO_LIMIT[name]: value})
             for p in self.params:
                 p.set_local(name, value)
-        self.vehicles = [Px4Vehicle(k, self.fleet, self.params[k], self.parts.home_ned[k], self.deadlines,
+        self.vehicles = [Commander(k, self.fleet, self.params[k], self.parts.home_ned[k], self.deadlines,
                                     self._apply_setpoint, airborne=bool(self.parts.airborne[k]), t=0.0,
                                     on_leave_offboard=self._leave_offboard)
                          for k in range(self.n)]
@@ -387,7 +387,7 @@ class SimBridge:
         self.schedule = tm.StreamSchedule(2 * self.n, [tm.ONBOARD_RATES, tm.GCS_RATES] * self.n,
                                           rng=np.random.default_rng(seed))
         self._att_cache: tuple[int, np.ndarray] | None = None
-        # telemetry through sim_bridge.wire's batched encoder; False: pymavlink per message (same bytes)
+        # telemetry through sim_bridge.framing's batched encoder; False: pymavlink per message (same bytes)
         self.fast_telemetry = True
 
     def _push_limits_to_params(self) -> None:
@@ -581,7 +581,7 @@ class SimBridge:
 
     def _send_telemetry(self, links: np.ndarray, cols: np.ndarray, snap: tm.Snapshot) -> None:
         """The due streams (``links`` ascending, ``cols`` ascending per link, as StreamSchedule.due
-        gives them): every message type encoded for all its links at once (sim_bridge.wire), the
+        gives them): every message type encoded for all its links at once (sim_bridge.framing), the
         same bytes, sequence numbers and datagrams as ``_send_telemetry_reference``."""
         m = len(links)
         starts = np.flatnonzero(np.r_[True, links[1:] != links[:-1]])

@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from offboard.core.rotation import to_dcm
 from offboard.core.geodesy import GeoReference
-from sim_bridge.wire import FrameEncoder
+from sim_bridge.framing import FrameEncoder
 
 HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 30, 31
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, HIL_STATE_QUATERNION = 32, 33, 115

@@ -22,7 +22,7 @@ spawn:
   spacing_m: 2.0                          # ground layout: minimum horizontal spacing
   altitude_m: 5.0                         # airborne: height of the lowest vehicle (shapes)
   yaw_deg: 0                              # or {id: deg}
-limits: {mpc_xy_vel_max: 12.0, drag_per_s: 1.0, ...}  # sim_bridge.physics.VehicleLimits fields
+limits: {mpc_xy_vel_max: 12.0, drag_per_s: 1.0, ...}  # sim_bridge.position_control.VehicleLimits fields
 estimate: {enabled: true, pos_bias_sigma_m: 0.15, ...} # sim_bridge.estimator.EstimateParams
 delay: {enabled: true, delay_s_xy: 0.15, delay_s_z: 0.03}
 camera: {rate_hz: 30, noise_deg: 0.5, fov_half_angle_deg: none, range_m: none, dropout: 0,
@@ -52,7 +52,7 @@ from offboard.core.geodesy import GeoReference
 from offboard.yamlfile import ConfigError, LocatedYaml
 from sim_bridge.camera import CameraParams
 from sim_bridge.estimator import DelayParams, EstimateParams
-from sim_bridge.physics import VehicleLimits
+from sim_bridge.position_control import VehicleLimits
 
 PX4_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default PX4_HOME_LAT / LON / ALT
 SHEAR = np.array([0.5, 0.25])  # ground layout: stacked vehicles move by SHEAR * height
@@ -258,7 +258,8 @@ class WorldConfig:
     def make_fleet(self, rng: np.random.Generator | None = None):
         """(Fleet, EstimateModel) wired together: the fleet flies the estimate and advances it."""
         from sim_bridge.estimator import EstimateModel
-        from sim_bridge.physics import Fleet, Wind
+        from sim_bridge.dynamics import Fleet
+        from sim_bridge.wind import Wind
         rng = rng or self.rng()
         est = EstimateModel(self.n, self.estimate, rng)
         w = self.wind

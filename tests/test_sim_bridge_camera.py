@@ -10,7 +10,7 @@ from offboard.bearings.wire import decode
 from offboard.formation import bearings
 from offboard.formation_file import load_formation
 from sim_bridge.camera import Camera, CameraParams, perturb
-from sim_bridge.physics import attitude_matrix, quaternion_to_rotation, rotation_to_quaternion
+from sim_bridge.dynamics import attitude_matrix, quaternion_to_rotation, rotation_to_quaternion
 from sim_bridge.world import airborne_layout, shape_ned
 
 T0 = 1_765_678_000.0  # a UNIX time

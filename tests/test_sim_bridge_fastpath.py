@@ -22,10 +22,11 @@ from pymavlink.dialects.v20 import common as mavlink2
 from offboard.formation_file import load_formation
 from sim_bridge import telemetry as tm
 from sim_bridge.estimator import DelayLine, compose, setpoint_of_row
-from sim_bridge.physics import Fleet, Setpoint, SetpointKind, VehicleLimits
-from sim_bridge.px4 import Setpoint as Px4Setpoint
+from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind
+from sim_bridge.position_control import VehicleLimits
+from sim_bridge.commander import Setpoint as Px4Setpoint
 from sim_bridge.server import SimBridge
-from sim_bridge.wire import FrameEncoder, decode_set_position_target_local_ned
+from sim_bridge.framing import FrameEncoder, decode_set_position_target_local_ned
 
 # ---------------------------------------------------------------- reference delay line (pre-vectorisation)
 

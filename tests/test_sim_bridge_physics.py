@@ -11,7 +11,9 @@ from offboard.formation_file import load_formation
 from offboard.sim.plants import build_plant
 from offboard.yamlfile import ConfigError
 from sim_bridge.estimator import DelayLine, DelayParams, EstimateModel, EstimateParams, compose
-from sim_bridge.physics import (G, Fleet, Setpoint, SetpointKind, VehicleLimits, Wind, quaternion_to_rotation)
+from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind, quaternion_to_rotation
+from sim_bridge.position_control import G, VehicleLimits
+from sim_bridge.wind import Wind
 from sim_bridge.world import WorldConfig, geodetic_to_ned, ned_to_geodetic
 
 DT = 0.004  # the server's 250 Hz physics step

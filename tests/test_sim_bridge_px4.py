@@ -19,7 +19,7 @@ from sim_bridge.params import (
     int_to_wire,
     wire_to_int,
 )
-from sim_bridge.px4 import Setpoint, decode_setpoint
+from sim_bridge.commander import Setpoint, decode_setpoint
 
 
 @given(st.integers(min_value=-(2**31), max_value=2**31 - 1))
