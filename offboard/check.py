@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import sys
-from pathlib import Path
-
 import numpy as np
 
-from .formation import Formation, FormationError
+from .core.configfile import ConfigError, LocatedYaml
+from .formation import Formation
 from .formation_file import load_formation
-from .yamlfile import ConfigError
 
 
 def add_arguments(p) -> None:
@@ -37,16 +35,16 @@ def describe(f: Formation) -> str:
 
 
 def _is_drone_config(path: str) -> bool:
+    """A mapping with a ``vehicle`` section (a file that does not parse is reported by either loader)."""
     try:
-        import yaml
-
-        data = yaml.safe_load(Path(path).read_text())
-    except Exception:
+        data = LocatedYaml(path).data
+    except ConfigError:
         return False
     return isinstance(data, dict) and "vehicle" in data
 
 
 def run(args) -> int:
+    """Exit 0 if every file is valid, else 2; each bad file gives one ``error: file:line: field: what`` line."""
     status = 0
     for path in args.paths:
         try:
@@ -60,7 +58,7 @@ def run(args) -> int:
                 f = load_formation(path)
                 if not args.quiet:
                     print(describe(f))
-        except (FormationError, ConfigError) as exc:
+        except ConfigError as exc:
             print(f"error: {exc}", file=sys.stderr)
             status = 2
     return status

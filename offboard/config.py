@@ -1,9 +1,12 @@
 """Per-drone field configuration: one YAML file per drone -> a frozen ``DroneConfig``.
 
-Validated twice: by the JSON Schema ``offboard/schemas/drone-config.schema.json`` (types, ranges,
-unknown keys; editors can use it too) and by semantic checks (the formation loads, the vehicle is
-in it, its role agrees, the URL parses, the fence contains the climb, the gains are valid for the
-law ...). Every error is one line ``file:line: field: what``. The format is in docs/daemon.md.
+The document is the frozen dataclass ``ConfigFile`` (its sections are the dataclasses below, the
+only place the defaults and ranges are written); ``offboard.core.configfile.build`` checks types,
+ranges and unknown keys, then semantic checks follow (the formation loads, the vehicle is in it,
+its role agrees, the URL parses, the fence contains the climb, the gains are valid for the law ...).
+Every error is one ``ConfigError`` line ``file:line: field: what``. The JSON Schema
+``offboard/schemas/drone-config.schema.json`` is generated from the dataclasses (for editors;
+``python -m offboard.config --write-schema``). The format is in docs/daemon.md.
 
 Vectors are local NED. ``DroneConfig.formation`` is the formation converted to NED and 3D
 (``to_frame("ned")``, ``embed_3d()``); ``DroneConfig.reference`` is in NED too.
@@ -13,19 +16,18 @@ from __future__ import annotations
 
 import copy
 import json
-import math
+import sys
 from dataclasses import dataclass, field, fields, replace
-from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
-from .formation import Formation, FormationError
+from .core.configfile import ConfigError, LocatedYaml, Rule, build, json_schema, spec
+from .formation import Formation
 from .formation_file import load_formation
 from .reference import ENU_TO_NED, Reference
 from .safety import Geofence, Limits
-from .yamlfile import ConfigError, LocatedYaml
 
 SCHEMA_PATH = Path(__file__).with_name("schemas") / "drone-config.schema.json"
 
@@ -43,12 +45,14 @@ DAEMON_GAINS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class VehicleConfig:
-    id: int
-    sysid: int
-    url: str
-    companion_sysid: int | None = None  # None: same as the autopilot (a companion computer)
-    companion_compid: int = 191
-    backend: str = "pymavlink"  # or "mavsdk": velocity setpoints through MAVSDK (docs/daemon.md)
+    id: int = spec(doc="formation agent id this drone flies")
+    sysid: int = spec(ge=1, le=255, doc="autopilot MAV_SYS_ID")
+    url: str = spec(doc="MAVLink connection, e.g. udpin://0.0.0.0:14540, udpout://HOST:PORT, serial:///dev/ttyS1:921600")
+    companion_sysid: int | None = spec(None, ge=1, le=255, doc="our source system id (null: the autopilot's sysid, as a companion computer)")
+    companion_compid: int = spec(191, ge=1, le=255, doc="our source component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)")
+    backend: Literal["pymavlink", "mavsdk"] = spec(
+        "pymavlink", doc="pymavlink: our own MAVLink stack (every feature); mavsdk: MAVSDK 4 in-process, velocity "
+                         "setpoints only, no signing, companion ids chosen by MAVSDK (docs/daemon.md, MAVSDK backend)")
 
     @property
     def source_system(self) -> int:
@@ -57,13 +61,18 @@ class VehicleConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    law: str = "ndo_px4"
-    rate_hz: float = 50.0
-    setpoint: str = "velocity"
-    gains: dict = field(default_factory=dict)  # user overrides only
-    leader_kp: float = 1.0
-    leader_setpoint: str = "position"  # position: PX4's position hold on p_ref(t) (+ v0 feed-forward); velocity: v0 + kp (p_ref - p)
-    min_neighbours: int = 2  # one bearing (or parallel ones) does not fix a position
+    law: Literal["ndo_backstepping", "bearing_pd", "bearing_plain", "ndo_px4"] = "ndo_px4"
+    rate_hz: float = spec(50.0, gt=0, le=1000)
+    setpoint: Literal["velocity", "acceleration"] = "velocity"
+    gains: dict = spec(factory=dict, doc="overrides of the law's gains (offboard/control/gains.py); defaults: "
+                                         "the daemon's gains, docs/daemon.md")
+    leader_kp: float = spec(1.0, ge=0, doc="leader position feedback gain on its reference, 1/s")
+    leader_setpoint: Literal["position", "velocity"] = spec(
+        "position", doc="leaders: position = PX4's own position hold on the reference p_ref(t) with v0 feed-forward "
+                        "(within 2 m of it; farther, the velocity law below); velocity = v0 + leader_kp (p_ref - p) "
+                        "(always with vehicle.backend mavsdk, which streams velocity only)")
+    min_neighbours: int = spec(2, ge=1, doc="fewer valid neighbour bearings than this for timeouts.bearing_loss_s "
+                                            "-> hold (one bearing, or parallel ones, does not fix a position)")
 
     def controller_gains(self, limits: Limits) -> dict:
         """Daemon defaults, overridden by the config, plus the protection limits from ``limits``."""
@@ -80,46 +89,74 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class TimeoutsConfig:
-    bearing_loss_s: float = 1.0
-    link_loss_s: float = 3.0
-    handshake_s: float = 60.0
-    mode_confirm_s: float = 5.0
+    bearing_loss_s: float = spec(1.0, gt=0)
+    link_loss_s: float = spec(3.0, gt=0)
+    handshake_s: float = spec(60.0, gt=0)
+    mode_confirm_s: float = spec(5.0, gt=0)
 
 
 @dataclass(frozen=True)
 class StartConfig:
-    altitude: float = 5.0
-    time: float | None = None
+    altitude: float = spec(5.0, gt=0, doc="climb to this height above the take-off point, m")
+    time: float | None = spec(None, doc="mission start, UNIX seconds (overridden by --start-at); null: when this "
+                                        "drone is ready")
 
 
 @dataclass(frozen=True)
 class BearingsConfig:
-    source: str = "udp"
+    source: Literal["udp", "sitl_camera"] = "udp"
     host: str = "0.0.0.0"
-    port: int = 15540
-    max_age_s: float = 0.5
-    max_future_s: float = 0.2
-    gcs_url: str = "udpin://0.0.0.0:14550"
-    share: bool = False  # sitl_camera: also send every other vehicle its bearings (one camera per machine)
+    port: int = spec(15540, ge=1, le=65535)
+    max_age_s: float = spec(0.5, gt=0)
+    max_future_s: float = spec(0.2, ge=0)
+    gcs_url: str = spec("udpin://0.0.0.0:14550", doc="sitl_camera only: where the vehicles' GCS telemetry arrives")
+    share: bool = spec(False, doc="sitl_camera only: also send every other vehicle its bearings (PortPlan camera "
+                                  "ports), so one daemon hosts the camera of the machine")
 
 
 @dataclass(frozen=True)
 class ReferenceConfig:
     """As written in the file (``frame`` may be ENU); ``DroneConfig.reference`` is the NED one."""
 
-    profile: str = "static"
-    velocity: tuple = (0.0, 0.0, 0.0)
-    amplitude: tuple = (0.0, 0.0, 0.0)
-    period_s: float = 20.0
-    frame: str | None = None
-    start_position: tuple | None = None
+    profile: Literal["static", "constant", "sinusoid"] = "static"
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    amplitude: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    period_s: float = spec(20.0, gt=0)
+    frame: Literal["ned", "enu"] | None = spec(None, doc="frame of velocity/amplitude (null: the formation file's frame)")
+    start_position: tuple[float, float, float] | None = spec(
+        None, doc="leaders: local NED point to fly to before the start (null: where the climb ends)")
 
 
 @dataclass(frozen=True)
 class LogConfig:
-    dir: str = "logs"
-    flush_s: float = 1.0
-    rate_hz: float | None = None
+    dir: str = spec("logs", doc="relative to this config file")
+    flush_s: float = spec(1.0, gt=0)
+    rate_hz: float | None = spec(None, gt=0, doc="log rows per second (null: every control tick)")
+
+
+# Ranges of the safety dataclasses (offboard/safety.py keeps them free of config concerns)
+RULES = {
+    Limits: {name: Rule(gt=0) for name in ("max_speed", "max_accel", "max_vertical_speed", "max_vertical_accel")},
+    Geofence: {"margin": Rule(ge=0), "return_speed": Rule(gt=0), "brake_gain": Rule(ge=0)},
+}
+
+
+@dataclass(frozen=True)
+class ConfigFile:
+    """The document as written: every default of a drone config is here (the schema is derived)."""
+
+    vehicle: VehicleConfig
+    formation: str = spec(doc="formation file, relative to this config file")
+    role: Literal["leader", "follower"] | None = spec(None, doc="optional; must agree with the formation's leaders")
+    control: ControlConfig = spec(factory=ControlConfig)
+    limits: Limits = spec(factory=Limits)
+    geofence: Geofence = spec(factory=Geofence)
+    timeouts: TimeoutsConfig = spec(factory=TimeoutsConfig)
+    start: StartConfig = spec(factory=StartConfig)
+    bearings: BearingsConfig = spec(factory=BearingsConfig)
+    reference: ReferenceConfig = spec(factory=ReferenceConfig)
+    on_stop: Literal["hold", "land"] = "hold"
+    log: LogConfig = spec(factory=LogConfig)
 
 
 # YAML section -> dataclass (the schema test checks these agree field by field)
@@ -186,71 +223,19 @@ def shift_url_port(url: str, offset: int) -> str:
 # ---------------------------------------------------------------- loading
 
 
-@lru_cache(maxsize=1)
 def schema() -> dict:
-    return json.loads(SCHEMA_PATH.read_text())
-
-
-class _Doc:
-    """A config document with line numbers (a file) or without (built in memory)."""
-
-    def __init__(self, data, path="<memory>", where=None):
-        self.data, self.path = data, str(path)
-        self._where = where
-
-    def where(self, fld: str) -> str:
-        return self._where(fld) if self._where else f"{self.path}: {fld}"
-
-    def error(self, fld: str, message: str) -> ConfigError:
-        return ConfigError(f"{self.where(fld)}: {message}")
-
-
-def _path_str(parts) -> str:
-    out = ""
-    for p in parts:
-        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    """The JSON Schema of a drone config, derived from ``ConfigFile`` (editors can use it)."""
+    out = {"$schema": "https://json-schema.org/draft/2020-12/schema",
+           "$id": "https://example.invalid/bearing-offboard/drone-config.schema.json",
+           "title": "offboard per-drone daemon configuration",
+           "description": "One file per drone, read by `offboard run CONFIG` and `offboard check CONFIG`. Vectors "
+                          "are local NED unless stated. See docs/daemon.md. Generated from offboard/config.py "
+                          "(python -m offboard.config --write-schema); do not edit."}
+    out.update(json_schema(ConfigFile, RULES))
     return out
 
 
-def _schema_errors(doc: _Doc) -> None:
-    import jsonschema
-
-    validator = jsonschema.Draft202012Validator(schema())
-    errors = sorted(validator.iter_errors(doc.data), key=lambda e: (list(map(str, e.absolute_path)), e.validator))
-    if not errors:
-        return
-    e = errors[0]
-    path = list(e.absolute_path)
-    if e.validator == "additionalProperties":
-        extra = sorted(set(e.instance) - set(e.schema.get("properties", {})))
-        known = ", ".join(e.schema.get("properties", {}))
-        fld = _path_str(path + [extra[0]]) if extra else _path_str(path)
-        raise doc.error(fld, f"unknown field (known: {known})")
-    if e.validator == "required":
-        missing = [k for k in e.validator_value if k not in e.instance]
-        raise doc.error(_path_str(path + missing[:1]), "missing (required)")
-    fld = _path_str(path) or "<document>"
-    if e.validator == "enum":
-        raise doc.error(fld, f"must be one of {', '.join(json.dumps(x) for x in e.validator_value)}, got {e.instance!r}")
-    raise doc.error(fld, f"{e.message}")
-
-
-def _defaults(sec_schema: dict) -> dict:
-    return {k: copy.deepcopy(v["default"]) for k, v in sec_schema["properties"].items() if "default" in v}
-
-
-def _section(doc: _Doc, name: str) -> dict:
-    sec_schema = schema()["properties"][name]
-    out = _defaults(sec_schema)
-    out.update(doc.data.get(name) or {})
-    return out
-
-
-def _tuple(x):
-    return None if x is None else tuple(float(v) for v in x)
-
-
-def _check_gains(doc: _Doc, law: str, gains: dict) -> None:
+def _check_gains(doc: LocatedYaml, law: str, gains: dict) -> None:
     from .control import LAWS
     from .control.gains import gains_from_dict
 
@@ -263,38 +248,38 @@ def _check_gains(doc: _Doc, law: str, gains: dict) -> None:
             raise doc.error(f"control.gains.{key}", str(exc)) from None
 
 
-def build_config(doc: _Doc, base_dir: Path) -> DroneConfig:
-    """Validate a document (schema, then semantics) and build the DroneConfig."""
-    if not isinstance(doc.data, dict):
-        raise ConfigError(f"{doc.path}: must be a YAML mapping with vehicle, formation, ...")
-    _schema_errors(doc)
-    d = doc.data
-    vehicle = VehicleConfig(**_section(doc, "vehicle"))
+def _check_url(doc: LocatedYaml, fld: str, url: str) -> None:
+    from .mavlink.url import parse_url
+
     try:
-        from .mavlink.url import parse_url
-
-        parse_url(vehicle.url)
+        parse_url(url)
     except ValueError as exc:
-        raise doc.error("vehicle.url", str(exc)) from None
+        raise doc.error(fld, str(exc)) from None
 
-    fpath = Path(d["formation"])
+
+def build_config(doc: LocatedYaml, base_dir: Path) -> DroneConfig:
+    """Validate a document (fields, then semantics) and build the DroneConfig."""
+    doc.mapping("vehicle, formation, ...")
+    cf: ConfigFile = build(ConfigFile, doc.data, doc, "", RULES)
+    vehicle, control, limits, geofence = cf.vehicle, cf.control, cf.limits, cf.geofence
+    _check_url(doc, "vehicle.url", vehicle.url)
+
+    fpath = Path(cf.formation)
     if not fpath.is_absolute():
         fpath = base_dir / fpath
     try:
         f_file = load_formation(fpath)
-    except FormationError as exc:
-        raise doc.error("formation", f"cannot use {d['formation']}: {exc}") from None
+    except ConfigError as exc:
+        raise doc.error("formation", f"cannot use {cf.formation}: {exc}") from None
     formation = f_file.embed_3d().to_frame("ned")
     if vehicle.id not in formation.ids:
         raise doc.error("vehicle.id", f"agent {vehicle.id} is not in formation {formation.name} "
                                       f"(agents: {list(formation.ids)})")
     role = "leader" if formation.is_leader(vehicle.id) else "follower"
-    if d.get("role") is not None and d["role"] != role:
-        raise doc.error("role", f"{d['role']} contradicts formation {formation.name}, where agent "
+    if cf.role is not None and cf.role != role:
+        raise doc.error("role", f"{cf.role} contradicts formation {formation.name}, where agent "
                                 f"{vehicle.id} is a {role} (leaders: {list(formation.leaders)})")
 
-    csec = _section(doc, "control")
-    control = ControlConfig(**csec)
     _check_gains(doc, control.law, control.gains)
     if vehicle.backend == "mavsdk" and control.setpoint != "velocity":
         # MAVSDK's acceleration setpoint has no yaw/yaw rate and the backend streams velocity only
@@ -304,9 +289,6 @@ def build_config(doc: _Doc, base_dir: Path) -> DroneConfig:
     if role == "follower" and control.min_neighbours > n_nb:
         raise doc.error("control.min_neighbours", f"{control.min_neighbours} exceeds agent {vehicle.id}'s "
                                                   f"{n_nb} neighbours in formation {formation.name}")
-    limits = Limits(**_section(doc, "limits"))
-    gsec = _section(doc, "geofence")
-    geofence = Geofence(**{**gsec, "min": _tuple(gsec["min"]), "max": _tuple(gsec["max"])})
     lo, hi = geofence.lo(), geofence.hi()
     bad = np.flatnonzero(~(lo < hi))
     if bad.size:
@@ -314,22 +296,12 @@ def build_config(doc: _Doc, base_dir: Path) -> DroneConfig:
                                         f"min {lo[bad[0]]:g} >= max {hi[bad[0]]:g}")
     if np.any(hi - lo <= 2 * geofence.margin):
         raise doc.error("geofence.margin", f"{geofence.margin:g} m leaves no room inside the box")
-    timeouts = TimeoutsConfig(**_section(doc, "timeouts"))
-    start = StartConfig(**_section(doc, "start"))
-    if not (lo[2] < -start.altitude < hi[2]):
-        raise doc.error("start.altitude", f"climb to {start.altitude:g} m (z = {-start.altitude:g} NED) is outside "
-                                          f"the geofence z range [{lo[2]:g}, {hi[2]:g}]")
-    bearings = BearingsConfig(**_section(doc, "bearings"))
-    if bearings.source == "sitl_camera":
-        try:
-            from .mavlink.url import parse_url
-
-            parse_url(bearings.gcs_url)
-        except ValueError as exc:
-            raise doc.error("bearings.gcs_url", str(exc)) from None
-    rsec = _section(doc, "reference")
-    ref_cfg = ReferenceConfig(**{**rsec, "velocity": _tuple(rsec["velocity"]), "amplitude": _tuple(rsec["amplitude"]),
-                                 "start_position": _tuple(rsec["start_position"])})
+    if not (lo[2] < -cf.start.altitude < hi[2]):
+        raise doc.error("start.altitude", f"climb to {cf.start.altitude:g} m (z = {-cf.start.altitude:g} NED) is "
+                                          f"outside the geofence z range [{lo[2]:g}, {hi[2]:g}]")
+    if cf.bearings.source == "sitl_camera":
+        _check_url(doc, "bearings.gcs_url", cf.bearings.gcs_url)
+    ref_cfg = cf.reference
     frame = ref_cfg.frame or f_file.frame
     ref = Reference(ref_cfg.profile, ref_cfg.velocity, ref_cfg.amplitude, ref_cfg.period_s)
     if frame == "enu":
@@ -339,24 +311,20 @@ def build_config(doc: _Doc, base_dir: Path) -> DroneConfig:
                                      f"{limits.max_speed:g} m/s")
     if ref_cfg.start_position is not None and not geofence.contains(ref_cfg.start_position):
         raise doc.error("reference.start_position", f"{list(ref_cfg.start_position)} is outside the geofence")
-    log = LogConfig(**_section(doc, "log"))
-    if log.rate_hz is not None and log.rate_hz > control.rate_hz:
-        raise doc.error("log.rate_hz", f"{log.rate_hz:g} exceeds control.rate_hz {control.rate_hz:g}")
-    if not math.isfinite(control.rate_hz):
-        raise doc.error("control.rate_hz", "must be finite")
-    return DroneConfig(vehicle, formation, role, control, limits, geofence, timeouts, start, bearings,
-                       ref_cfg, ref, d.get("on_stop", "hold"), log, doc.path, str(fpath), copy.deepcopy(d))
+    if cf.log.rate_hz is not None and cf.log.rate_hz > control.rate_hz:
+        raise doc.error("log.rate_hz", f"{cf.log.rate_hz:g} exceeds control.rate_hz {control.rate_hz:g}")
+    return DroneConfig(vehicle, formation, role, control, limits, geofence, cf.timeouts, cf.start, cf.bearings,
+                       ref_cfg, ref, cf.on_stop, cf.log, doc.path, str(fpath), copy.deepcopy(doc.data))
 
 
 def load_config(path: str | Path) -> DroneConfig:
     """Read, validate and build a drone config; raises ConfigError ``file:line: field: what``."""
-    y = LocatedYaml(path)
-    return build_config(_Doc(y.data, y.path, y.where), Path(path).resolve().parent)
+    return build_config(LocatedYaml(path), Path(path).resolve().parent)
 
 
 def config_from_dict(data: dict, base_dir: str | Path = ".", source: str = "<memory>") -> DroneConfig:
     """The same validation for a document built in memory (relative paths against ``base_dir``)."""
-    return build_config(_Doc(copy.deepcopy(data), source), Path(base_dir))
+    return build_config(LocatedYaml.from_data(copy.deepcopy(data), source), Path(base_dir))
 
 
 # ---------------------------------------------------------------- swarm generator
@@ -432,3 +400,19 @@ def write_swarm_configs(out_dir: str | Path, formation_path: str | Path, **kwarg
 
 def dataclass_field_names(cls) -> list[str]:
     return [f.name for f in fields(cls)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m offboard.config --write-schema``: regenerate the JSON Schema from the dataclasses."""
+    argv = sys.argv[1:] if argv is None else argv
+    text = json.dumps(schema(), indent=2) + "\n"
+    if argv == ["--write-schema"]:
+        SCHEMA_PATH.write_text(text)
+        print(f"wrote {SCHEMA_PATH}")
+    else:
+        print(text, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

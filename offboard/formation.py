@@ -16,13 +16,15 @@ from typing import Iterable
 
 import numpy as np
 
+from .core.configfile import ConfigError
+
 FRAMES = ("ned", "enu")
 # ENU <-> NED is the same involution: (x, y, z) -> (y, x, -z).
 _ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
-class FormationError(ValueError):
-    """A formation that cannot be used; the message names what and where."""
+class FormationError(ConfigError):
+    """A formation that cannot be used; the message names what and where (one error type: a ConfigError)."""
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ the shipped example configs pass `offboard check`."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -11,9 +12,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from offboard.config import (DAEMON_GAINS, SECTIONS, DroneConfig, config_from_dict, load_config, schema,
+from offboard.config import (DAEMON_GAINS, SCHEMA_PATH, SECTIONS, config_from_dict, load_config, schema,
                              swarm_configs, swarm_documents, write_swarm_configs)
-from offboard.yamlfile import ConfigError
+from offboard.core.configfile import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 CUBE = ROOT / "configs" / "formations" / "cube.yaml"
@@ -83,23 +84,23 @@ def test_good_config_builds_frozen_dataclasses(tmp_path):
 # (what to replace in GOOD, the field the error must name, the line it must point at, a phrase)
 BAD = [
     ("  id: 3\n", "  id: 99\n", "vehicle.id", 2, "not in formation"),
-    ("  id: 3\n", "  id: three\n", "vehicle.id", 2, "not of type"),
-    ("  sysid: 3\n", "  sysid: 0\n", "vehicle.sysid", 3, "minimum"),
+    ("  id: 3\n", "  id: three\n", "vehicle.id", 2, "must be an integer"),
+    ("  sysid: 3\n", "  sysid: 0\n", "vehicle.sysid", 3, "must be >= 1, got 0"),
     ("  url: udpin://0.0.0.0:14542\n", "  url: tcp://x:1\n", "vehicle.url", 4, "unknown scheme"),
     ("role: follower\n", "role: leader\n", "role", 6, "contradicts"),
     ("  law: ndo_backstepping\n", "  law: pid\n", "control.law", 8, "must be one of"),
-    ("  rate_hz: 50\n", "  rate_hz: 0\n", "control.rate_hz", 9, "less than or equal to the minimum"),
+    ("  rate_hz: 50\n", "  rate_hz: 0\n", "control.rate_hz", 9, "must be > 0, got 0"),
     ("  setpoint: velocity\n", "  setpoint: attitude\n", "control.setpoint", 10, "must be one of"),
     ("    k1: 0.5\n", "    k1: -1\n", "control.gains.k1", 12, "must be > 0"),
     ("    k1: 0.5\n", "    kk: 1\n", "control.gains.kk", 12, "unknown gain"),
     ("  min_neighbours: 2\n", "  min_neighbours: 9\n", "control.min_neighbours", 13, "exceeds"),
-    ("  max_speed: 3.0\n", "  max_speed: -3\n", "limits.max_speed", 15, "less than or equal to the minimum"),
+    ("  max_speed: 3.0\n", "  max_speed: -3\n", "limits.max_speed", 15, "must be > 0, got -3"),
     ("  max: [50, 50, 0]\n", "  max: [50, -60, 0]\n", "geofence.max", 19, "must exceed"),
-    ("  max: [50, 50, 0]\n", "  max: [50, 50]\n", "geofence.max", 19, "too short"),
-    ("  bearing_loss_s: 1.0\n", "  bearing_loss_s: 0\n", "timeouts.bearing_loss_s", 21, "minimum"),
+    ("  max: [50, 50, 0]\n", "  max: [50, 50]\n", "geofence.max", 19, "must be a list of 3 numbers"),
+    ("  bearing_loss_s: 1.0\n", "  bearing_loss_s: 0\n", "timeouts.bearing_loss_s", 21, "must be > 0"),
     ("  altitude: 5.0\n", "  altitude: 40.0\n", "start.altitude", 23, "outside the geofence"),
     ("  source: udp\n", "  source: radio\n", "bearings.source", 25, "must be one of"),
-    ("  port: 15542\n", "  port: 70000\n", "bearings.port", 26, "maximum"),
+    ("  port: 15542\n", "  port: 70000\n", "bearings.port", 26, "must be <= 65535, got 70000"),
     ("  profile: sinusoid\n", "  profile: zigzag\n", "reference.profile", 28, "must be one of"),
     ("  amplitude: [0.5, 0, 0]\n", "  amplitude: [5, 0, 0]\n", "reference", 27, "exceeds limits.max_speed"),
     ("on_stop: land\n", "on_stop: crash\n", "on_stop", 32, "must be one of"),
@@ -128,7 +129,7 @@ def test_missing_required_field(tmp_path):
 
 def test_invalid_yaml_names_line(tmp_path):
     p = write(tmp_path, GOOD.replace("  rate_hz: 50\n", "  rate_hz: [50\n"))
-    with pytest.raises(ConfigError, match=rf"^{p}:\d+: invalid YAML"):
+    with pytest.raises(ConfigError, match=rf"^{p}:10: control.rate_hz: invalid YAML: expected ','"):
         load_config(p)
 
 
@@ -138,29 +139,37 @@ def test_leader_role_derived_from_formation(tmp_path):
     assert cfg.role == "leader" and cfg.is_leader
 
 
-def test_schema_and_dataclasses_agree():
-    props = schema()["properties"]
+def test_schema_is_generated_from_the_dataclasses():
+    """Defaults and ranges are written once (the dataclasses); the shipped schema is their image."""
+    shipped = json.loads(SCHEMA_PATH.read_text())
+    assert shipped == schema(), "regenerate: python -m offboard.config --write-schema"
+    props = shipped["properties"]
     for section, cls in SECTIONS.items():
         sec = props[section]["properties"]
-        names = [f.name for f in dataclasses.fields(cls)]
-        assert set(sec) == set(names), (section, set(sec) ^ set(names))
+        assert set(sec) == {f.name for f in dataclasses.fields(cls)}, section
         for f in dataclasses.fields(cls):
-            default = f.default if f.default is not dataclasses.MISSING else (
-                f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
-            if default is dataclasses.MISSING:
-                assert section in ("vehicle",) and f.name in schema()["properties"][section]["required"]
-                continue
-            want = sec[f.name].get("default", dataclasses.MISSING)
-            got = list(default) if isinstance(default, tuple) else default
-            assert want == got, (section, f.name, want, got)
-    top = set(props) - set(SECTIONS)
-    assert top == {"formation", "role", "on_stop"}
-    assert {f.name for f in dataclasses.fields(DroneConfig)} >= set(SECTIONS) | {"formation", "role", "on_stop"}
+            if f.default is not dataclasses.MISSING:
+                want = list(f.default) if isinstance(f.default, tuple) else f.default
+                assert sec[f.name]["default"] == want, (section, f.name)
+    assert set(props) - set(SECTIONS) == {"formation", "role", "on_stop"}
+    assert set(props["control"]["properties"]["law"]["enum"]) == set(DAEMON_GAINS)
     # the daemon's gains are valid gains of their laws
     from offboard.control import LAWS
     from offboard.control.gains import gains_from_dict
     for law, gains in DAEMON_GAINS.items():
         gains_from_dict(LAWS[law][1], gains, law)
+
+
+def test_schema_accepts_the_examples_and_rejects_what_the_loader_rejects(tmp_path):
+    """The generated schema is a real JSON Schema that agrees with the loader on types and ranges."""
+    jsonschema = pytest.importorskip("jsonschema")
+    validator = jsonschema.Draft202012Validator(schema())
+    for p in DRONE_CONFIGS:
+        assert not list(validator.iter_errors(yaml.safe_load(p.read_text()))), p
+    for old, new, field, _line, _phrase in BAD:
+        doc = yaml.safe_load(GOOD.replace(old, new, 1))
+        if field in ("vehicle.sysid", "control.rate_hz", "bearings.port", "control.law", "logs", "limits.max_speed"):
+            assert list(validator.iter_errors(doc)), field
 
 
 def test_example_configs_pass_offboard_check():

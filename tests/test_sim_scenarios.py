@@ -87,5 +87,5 @@ def test_bad_formation_path_and_yaml(tmp_path):
     with pytest.raises(ConfigError, match=rf"^{path}:2: formation: .*cannot read"):
         load_scenario(path)
     path = write(tmp_path, GOOD.replace("sim: {dt", "sim: {{dt"))
-    with pytest.raises(ConfigError, match=rf"^{path}:\d+: invalid YAML"):
+    with pytest.raises(ConfigError, match=rf"^{path}:\d+: sim: invalid YAML"):
         load_scenario(path)

@@ -161,7 +161,7 @@ def _path_at_error(text: str) -> str:
         pass
     out = ""
     for frame in stack:
-        if frame[0] == "map" and frame[1] is not None:
+        if frame[0] == "map" and frame[1] not in (None, "", "?"):
             out += f".{frame[1]}" if out else str(frame[1])
     return out
 
