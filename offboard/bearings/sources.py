@@ -7,19 +7,137 @@
 ``start()`` binds/starts, ``close()`` stops and ends the iteration; ``__aiter__`` yields one list
 of measurements per camera frame (possibly empty: the camera is alive but saw nothing). A slow
 consumer never blocks the source: beyond ``queue_size`` frames the oldest is dropped and counted
-(``stats["overflow"]``). Sources never raise on bad input; they count it in ``stats``.
+(``stats["overflow"]``). Sources never raise on bad input; they count it.
+
+``UdpBearingSource`` is the network edge of the bearing feed: bind address, sender allow-list,
+HMAC-SHA256 authentication and the replay window (``BearingFeedSecurity``), then the pure decoder
+(``offboard.core.bearing_wire``) validates every field. Only frames that pass everything reach the
+queue, so invalid datagrams cannot displace real ones; the work per datagram is bounded (size and
+bearing count) and the socket is drained in batches.
 """
 
 from __future__ import annotations
 
 import asyncio
-from collections import Counter
+import hmac
+import ipaddress
+import math
+import os
+import socket
+import stat
+import time
+from collections import Counter, OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
 from typing import AsyncIterator, Protocol, runtime_checkable
 
-from ..core.measurement import BearingMeasurement
 from ..core.bearing_wire import MAX_DATAGRAM, WireError, decode_frame
+from ..core.measurement import BearingMeasurement
 
 _CLOSED = object()
+AUTH_MAGIC = b"BHS1"  # authenticated datagram: AUTH_MAGIC + HMAC-SHA256(key, payload) (32 bytes) + payload
+AUTH_TAG = 32
+DRAIN_BATCH = 256  # datagrams read per wake-up at most: other tasks run between batches
+RCVBUF = 1 << 21  # ask the kernel for a 2 MiB receive buffer (capped at net.core.rmem_max)
+MAX_SENDERS = 1024  # replay state kept for at most this many authenticated senders
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if os.uname().sysname == "Linux" else None)
+
+# Rejections made here, before the decoder (counted in ``rejected_frames`` with the decoder's).
+SOURCE_REASONS = ("not_allowed", "unauthenticated", "bad_signature", "replayed")
+
+
+class KeyFileError(ValueError):
+    """A bearing key file that is missing, unreadable, too open or not a hex key; names the file."""
+
+
+@dataclass(frozen=True)
+class BearingFeedSecurity:
+    """Network settings of one bearing feed (drone config section ``bearings``).
+
+    ``bind``: local address (loopback by default: only this machine can send);
+    ``allowed_senders``: source addresses or networks ("192.168.1.20", "10.0.0.0/24") allowed to
+    send, empty = any that can reach ``bind``; ``key_file``: file holding this drone's HMAC key
+    (hex, >= 16 bytes, permissions 0600 or stricter); ``require_auth``: reject unauthenticated
+    frames (needs ``key_file``); ``replay_window_s``: an authenticated frame's ``t`` must be
+    within this of the receive time, and its ``seq`` newer than the last accepted from its sender.
+    """
+
+    bind: str = "127.0.0.1"
+    allowed_senders: tuple = ()
+    key_file: str | None = None
+    require_auth: bool = False
+    replay_window_s: float = 2.0
+
+    def __post_init__(self):
+        def bad(field: str, why: str):
+            raise ValueError(f"bearings.{field}: {why}")
+
+        if not isinstance(self.bind, str):
+            bad("bind", f"must be an IP address, got {self.bind!r}")
+        try:
+            ipaddress.ip_address(self.bind)
+        except ValueError:
+            bad("bind", f"must be an IP address (127.0.0.1, 0.0.0.0, a local interface), got {self.bind!r}")
+        senders = self.allowed_senders
+        if isinstance(senders, str) or not isinstance(senders, (tuple, list)):
+            bad("allowed_senders", f"must be a list of addresses or networks, got {senders!r}")
+        for k, a in enumerate(senders):
+            try:
+                ipaddress.ip_network(a, strict=False)
+            except (TypeError, ValueError):
+                bad(f"allowed_senders[{k}]", f"{a!r} is not an IP address or network")
+        object.__setattr__(self, "allowed_senders", tuple(senders))
+        if self.key_file is not None and not (isinstance(self.key_file, (str, os.PathLike)) and str(self.key_file)):
+            bad("key_file", f"must be a file path, got {self.key_file!r}")
+        if not isinstance(self.require_auth, bool):
+            bad("require_auth", f"must be true or false, got {self.require_auth!r}")
+        if self.require_auth and self.key_file is None:
+            bad("require_auth", "needs bearings.key_file (the drone's HMAC key)")
+        w = self.replay_window_s
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w > 0):
+            bad("replay_window_s", f"must be a number > 0 (s), got {w!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BearingFeedSecurity":
+        """From the YAML keys (``bind``, ``allowed_senders``, ``key_file``, ``require_auth``,
+        ``replay_window_s``); an unknown key is an error naming it."""
+        known = {"bind", "allowed_senders", "key_file", "require_auth", "replay_window_s"}
+        for k in d:
+            if k not in known:
+                raise ValueError(f"bearings.{k}: unknown key (expected one of {sorted(known)})")
+        return cls(**d)
+
+    def load_key(self) -> bytes | None:
+        return None if self.key_file is None else load_key(self.key_file)
+
+
+def load_key(path) -> bytes:
+    """The HMAC key in ``path`` (hex text, at least 32 hex digits). Refuses a file that group or
+    other can read or write, naming the file."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError as exc:
+        raise KeyFileError(f"bearing key file {p}: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise KeyFileError(f"bearing key file {p}: not a regular file")
+    if st.st_mode & 0o077:
+        raise KeyFileError(f"bearing key file {p}: permissions {stat.S_IMODE(st.st_mode):04o} let group/other "
+                           f"access it; run chmod 600 {p}")
+    try:
+        text = p.read_text("ascii").strip()
+        key = bytes.fromhex(text)
+    except (OSError, UnicodeDecodeError, ValueError):
+        raise KeyFileError(f"bearing key file {p}: must hold the key as hex digits on one line "
+                           f"(python3 -c 'import secrets; print(secrets.token_hex(32))')") from None
+    if len(key) < 16:
+        raise KeyFileError(f"bearing key file {p}: key of {len(key)} bytes is too short (at least 16)")
+    return key
+
+
+def sign(key: bytes, payload: bytes) -> bytes:
+    """An authenticated datagram: ``AUTH_MAGIC + HMAC-SHA256(key, payload) + payload``."""
+    return AUTH_MAGIC + hmac.new(key, payload, "sha256").digest() + payload
 
 
 @runtime_checkable
@@ -64,55 +182,113 @@ class FrameQueue:
             yield frame
 
 
-class _WireProtocol(asyncio.DatagramProtocol):
-    def __init__(self, owner: "UdpBearingSource"):
-        self.owner = owner
+class _Allowed:
+    """Sender allow-list: exact addresses in a set, networks tested only for the rest."""
 
-    def datagram_received(self, data: bytes, addr) -> None:
-        self.owner._datagram(data, addr)
+    def __init__(self, senders):
+        nets = [ipaddress.ip_network(a, strict=False) for a in senders]
+        self.exact = {str(n.network_address) for n in nets if n.num_addresses == 1}
+        self.nets = [n for n in nets if n.num_addresses > 1]
+        self.any = not nets
 
-    def error_received(self, exc: Exception) -> None:
-        self.owner.stats["socket_errors"] += 1
+    def __contains__(self, host: str) -> bool:
+        if self.any or host in self.exact:
+            return True
+        if not self.nets:
+            return False
+        try:
+            a = ipaddress.ip_address(host)
+        except ValueError:
+            return False
+        return any(a in n for n in self.nets)
 
 
 class UdpBearingSource:
-    """Wire-format datagrams (docs/bearings.md) on ``bind_host:port`` (port 0: any free port,
-    read ``port`` after ``start``). ``observer_id``: keep only this observer's measurements
-    (others are counted in ``stats["wrong_observer"]``); None keeps all.
+    """Wire-format datagrams (docs/bearings.md) on ``bind_host:port`` (``bind_host`` None:
+    ``security.bind``, loopback by default; port 0: any free port, read ``port`` after ``start``).
 
-    ``stats`` counters: datagrams, measurements, malformed, oversize, wrong_observer, overflow,
-    socket_errors. ``last_error``: one line naming the sender and the bad field.
+    ``observer_id``: keep only this observer's frames ("wrong_observer"); ``neighbours``: reject
+    bearings to other ids ("unknown_neighbour"); ``max_age_s`` / ``max_future_s``: reject stale /
+    future stamps against the receive time (use the book's limits); None skips a check (the book
+    still makes it). ``security``: allow-list, key, replay window (``BearingFeedSecurity``).
+
+    Counters: ``stats`` (datagrams, frames, measurements, overflow, socket_errors, kernel_drops),
+    ``rejected_frames`` (reason -> datagrams: ``SOURCE_REASONS`` + ``bearing_wire.FRAME_REASONS``),
+    ``rejected_bearings`` (reason -> bearings: ``bearing_wire.BEARING_REASONS``).
+    ``last_error``: one line naming the sender, the field and the reason.
     """
 
-    def __init__(self, bind_host: str = "127.0.0.1", port: int = 0, observer_id: int | None = None,
-                 *, queue_size: int = 64):
-        self.bind_host = bind_host
+    def __init__(self, bind_host: str | None = None, port: int = 0, observer_id: int | None = None, *,
+                 neighbours=None, max_age_s: float | None = None, max_future_s: float | None = None,
+                 unit_tol: float = 1e-3, security: BearingFeedSecurity | None = None, queue_size: int = 64,
+                 clock=time.time):
+        self.security = security or BearingFeedSecurity()
+        self.bind_host = bind_host if bind_host is not None else self.security.bind
         self._port = int(port)
         self.observer_id = observer_id
+        self.neighbours = None if neighbours is None else tuple(int(a) for a in neighbours)
+        self.max_age_s, self.max_future_s, self.unit_tol = max_age_s, max_future_s, unit_tol
+        self._key = self.security.load_key()  # KeyFileError (naming the file) here, at construction
+        self._allowed = _Allowed(self.security.allowed_senders)
+        self._last_seq: OrderedDict = OrderedDict()  # sender host -> last accepted seq
+        self.clock = clock
         self.stats: Counter = Counter()
+        self.rejected_frames: Counter = Counter()
+        self.rejected_bearings: Counter = Counter()
         self.last_error: str | None = None
         self._queue_size = queue_size
         self._queue: FrameQueue | None = None
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._kernel_drops = 0
+
+    @classmethod
+    def for_drone(cls, cfg, security: BearingFeedSecurity | None = None) -> "UdpBearingSource":
+        """The feed of one drone config: its port, observer id, neighbours and the book's limits.
+        ``security`` defaults to ``cfg.bearings.security`` when the config has one."""
+        b = cfg.bearings
+        sec = security or getattr(b, "security", None) or BearingFeedSecurity()
+        host = getattr(b, "host", None)
+        return cls(host if host is not None else sec.bind, b.port, observer_id=cfg.vehicle.id,
+                   neighbours=cfg.neighbours, max_age_s=b.max_age_s, max_future_s=b.max_future_s, security=sec)
 
     @property
     def port(self) -> int:
-        if self._transport is not None:
-            return self._transport.get_extra_info("sockname")[1]
+        if self._sock is not None:
+            return self._sock.getsockname()[1]
         return self._port
 
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected_frames.values()) + sum(self.rejected_bearings.values())
+
     async def start(self) -> None:
-        if self._transport is not None:
+        if self._sock is not None:
             return
         self._queue = FrameQueue(self._queue_size, self.stats)
-        loop = asyncio.get_running_loop()
-        self._transport, _ = await loop.create_datagram_endpoint(
-            lambda: _WireProtocol(self), local_addr=(self.bind_host, self._port))
+        family = socket.AF_INET6 if ":" in self.bind_host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+            if SO_RXQ_OVFL is not None:
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)  # kernel drop count per datagram
+                except OSError:
+                    pass
+            sock.bind((self.bind_host, self._port))
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            raise
+        self._sock = sock
+        self._loop = asyncio.get_running_loop()
+        self._loop.add_reader(sock.fileno(), self._drain)
 
     async def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._sock is not None:
+            self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
         if self._queue is not None:
             self._queue.close()
 
@@ -128,30 +304,69 @@ class UdpBearingSource:
             raise RuntimeError("UdpBearingSource: call start() before iterating")
         return self._queue.__aiter__()
 
-    def _datagram(self, data: bytes, addr) -> None:
+    def _drain(self) -> None:
+        """Read up to DRAIN_BATCH datagrams (the loop calls again while more are waiting)."""
+        sock = self._sock
+        for _ in range(DRAIN_BATCH):
+            try:
+                data, anc, _, addr = sock.recvmsg(MAX_DATAGRAM + 1, 64)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable reported on the socket
+                self.stats["socket_errors"] += 1
+                return
+            for level, kind, value in anc:
+                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                    self._kernel_drops = int.from_bytes(value[:4], "little")
+                    self.stats["kernel_drops"] = self._kernel_drops
+            self.datagram(data, addr, self.clock())
+
+    def _reject(self, reason: str, addr, what: str) -> None:
+        self.rejected_frames[reason] += 1
+        self.last_error = f"{addr[0]}:{addr[1]}: {what} ({reason})"
+
+    def datagram(self, data: bytes, addr, now: float) -> None:
+        """One datagram from ``addr`` received at ``now`` (UNIX s): check, decode, count, queue."""
         self.stats["datagrams"] += 1
-        if len(data) > MAX_DATAGRAM:
-            self.stats["malformed"] += 1
-            self.stats["oversize"] += 1
-            self.last_error = f"{addr[0]}:{addr[1]}: datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}"
-            return
+        if addr[0] not in self._allowed:
+            return self._reject("not_allowed", addr, "sender is not in bearings.allowed_senders")
+        signed = data[:4] == AUTH_MAGIC
+        if signed:
+            if self._key is None:
+                return self._reject("unauthenticated", addr, "authenticated frame but no bearings.key_file")
+            if len(data) < 4 + AUTH_TAG or not hmac.compare_digest(
+                    data[4:4 + AUTH_TAG], hmac.new(self._key, data[4 + AUTH_TAG:], "sha256").digest()):
+                return self._reject("bad_signature", addr, "HMAC does not match this drone's key")
+            data = data[4 + AUTH_TAG:]
+        elif self.security.require_auth:
+            return self._reject("unauthenticated", addr, "frame is not authenticated (bearings.require_auth)")
         try:
-            wf = decode_frame(data)
+            wf = decode_frame(data, observer=self.observer_id, neighbours=self.neighbours, now=now,
+                              max_age_s=self.max_age_s, max_future_s=self.max_future_s, unit_tol=self.unit_tol)
         except WireError as exc:
-            self.stats["malformed"] += 1
-            self.last_error = f"{addr[0]}:{addr[1]}: {exc}"
-            return
+            return self._reject(exc.reason, addr, str(exc))
         except Exception as exc:  # never let one datagram stop the feed
-            self.stats["malformed"] += 1
-            self.last_error = f"{addr[0]}:{addr[1]}: undecodable ({type(exc).__name__}: {exc})"
-            return
-        ms = wf.measurements
-        if self.observer_id is not None and wf.vehicle != self.observer_id:
-            # a frame for another vehicle: a mis-addressed camera; count its bearings (or the frame)
-            self.stats["wrong_observer"] += max(len(ms), 1)
-            self.last_error = (f"{addr[0]}:{addr[1]}: frame of vehicle {wf.vehicle} sent to the "
-                               f"camera port of vehicle {self.observer_id}")
-            return
-        self.stats["measurements"] += len(ms)
+            return self._reject("bad_json", addr, f"undecodable ({type(exc).__name__}: {exc})")
+        if signed:  # replay: only an authenticated, valid frame may advance the sender's counter
+            last = self._last_seq.get(addr[0])
+            if wf.seq is None:
+                return self._reject("replayed", addr, "authenticated frame without seq")
+            if last is not None and wf.seq <= last:
+                return self._reject("replayed", addr, f"seq {wf.seq} not newer than {last}")
+            if abs(now - wf.t) > self.security.replay_window_s:
+                return self._reject("replayed", addr, f"t is {now - wf.t:.3f} s from now "
+                                                      f"(window {self.security.replay_window_s} s)")
+            self._last_seq[addr[0]] = wf.seq
+            self._last_seq.move_to_end(addr[0])
+            if len(self._last_seq) > MAX_SENDERS:
+                self._last_seq.popitem(last=False)
+        for r in wf.rejected:
+            self.rejected_bearings[r.reason] += 1
+        if wf.rejected:
+            self.last_error = f"{addr[0]}:{addr[1]}: vehicle {wf.vehicle}: {wf.rejected[0]}"
+            if not wf.measurements:
+                return  # nothing valid in it: it never reaches the queue
+        self.stats["frames"] += 1
+        self.stats["measurements"] += len(wf.measurements)
         assert self._queue is not None
-        self._queue.put(ms)
+        self._queue.put(wf.measurements)

@@ -7,7 +7,14 @@
 ``vehicle`` is the observer's formation agent id, ``t`` the exposure time in UNIX seconds,
 ``frame`` "frd" (body) or "ned"; per bearing ``id`` (neighbour agent id), ``u`` (unit 3-vector),
 optional ``sigma`` (rad) or ``cov`` (2x2 rad^2, tangent plane), optional ``predicted`` (bool),
-optional ``t`` overriding the message time for that bearing.
+optional ``t`` overriding the message time for that bearing; optional ``seq`` (integer frame
+counter, required in authenticated frames: the replay check).
+
+The decoder is pure (no clock, no sockets: ``now`` is passed in) and validates every field. A
+datagram that cannot be a frame raises ``WireError`` with a ``reason`` in ``FRAME_REASONS``; a
+frame is otherwise returned with its valid bearings in ``measurements`` and every invalid one in
+``rejected`` (a ``Rejection`` with a reason in ``BEARING_REASONS``). Nothing a sender puts in a
+datagram raises anything else.
 """
 
 from __future__ import annotations
@@ -18,17 +25,59 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .measurement import FRAMES, BearingMeasurement
+from .measurement import COV_SYMMETRY_TOL, FRAMES, BearingMeasurement
 
 VERSION = 1
 MAX_DATAGRAM = 65000
+MAX_BEARINGS = 256  # per frame: bounds the work one datagram can cost (a formation has far fewer)
+
+# Frame-level reasons (the whole datagram is rejected), in the order they are tested.
+FRAME_REASONS = ("oversize", "bad_json", "bad_type", "bad_version", "bad_id", "bad_timestamp", "bad_frame",
+                 "bad_bearings", "bad_seq", "wrong_observer", "future", "stale")
+# Bearing-level reasons (that bearing is rejected, the others of the frame are kept), first that applies.
+BEARING_REASONS = ("bad_bearing", "bad_id", "bad_shape", "nan", "zero", "non_unit", "bad_timestamp", "bad_sigma",
+                   "bad_covariance", "bad_predicted", "self_bearing", "duplicate", "unknown_neighbour", "future",
+                   "stale")
 
 
 class WireError(ValueError):
-    """A datagram that is not a valid bearing message; says which field is wrong."""
+    """A datagram that is not a valid bearing frame; ``reason`` is one of ``FRAME_REASONS`` and
+    the message names the field."""
+
+    def __init__(self, message: str, reason: str = "bad_type"):
+        super().__init__(message)
+        self.reason = reason
 
 
-def encode(vehicle: int, t: float, frame: str, ids, vectors, sigma=None, predicted=None) -> bytes:
+@dataclass(frozen=True)
+class Rejection:
+    """One rejected bearing: ``index`` in the frame's ``bearings`` list, ``reason`` (one of
+    ``BEARING_REASONS``), ``detail`` (one line naming the field)."""
+
+    index: int
+    neighbour: int | None
+    reason: str
+    detail: str
+
+    def __str__(self) -> str:
+        return f"bearings[{self.index}]: {self.detail} ({self.reason})"
+
+
+@dataclass(frozen=True)
+class WireFrame:
+    """A decoded datagram: the observer (``vehicle``), message time, frame, the valid
+    measurements (may be empty: a camera frame in which nothing was seen), the rejected bearings
+    and the optional frame counter ``seq``."""
+
+    vehicle: int
+    t: float
+    frame: str
+    measurements: list
+    rejected: tuple = ()
+    seq: int | None = None
+
+
+def encode(vehicle: int, t: float, frame: str, ids, vectors, sigma=None, predicted=None, seq: int | None = None) -> bytes:
     """Encode one camera frame: ``ids`` (k,), ``vectors`` (k, 3), ``sigma`` scalar or (k,)."""
     vectors = np.asarray(vectors, dtype=float).reshape(-1, 3)
     k = len(vectors)
@@ -44,10 +93,12 @@ def encode(vehicle: int, t: float, frame: str, ids, vectors, sigma=None, predict
         items.append(item)
     msg = {"type": "bearings", "v": VERSION, "vehicle": int(vehicle), "t": float(t), "frame": frame,
            "bearings": items}
+    if seq is not None:
+        msg["seq"] = int(seq)
     return json.dumps(msg, separators=(",", ":")).encode()
 
 
-def encode_measurements(ms: list[BearingMeasurement]) -> bytes:
+def encode_measurements(ms: list[BearingMeasurement], seq: int | None = None) -> bytes:
     """Encode measurements of one observer (each keeps its own timestamp and uncertainty)."""
     if not ms:
         raise WireError("no measurements to encode")
@@ -63,79 +114,184 @@ def encode_measurements(ms: list[BearingMeasurement]) -> bytes:
         items.append(item)
     msg = {"type": "bearings", "v": VERSION, "vehicle": ms[0].observer, "t": ms[0].timestamp,
            "frame": ms[0].frame, "bearings": items}
+    if seq is not None:
+        msg["seq"] = int(seq)
     return json.dumps(msg, separators=(",", ":")).encode()
 
 
-def _num(x, what: str) -> float:
+def decode(data: bytes, **limits) -> list[BearingMeasurement]:
+    """The valid measurements of one datagram (``decode_frame(data, **limits).measurements``).
+    Raises WireError for a datagram that is not a frame."""
+    return decode_frame(data, **limits).measurements
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _to_float(x) -> float | None:
+    """A JSON number as float; None for anything else (bools, strings, integers beyond float)."""
     if isinstance(x, bool) or not isinstance(x, (int, float)):
-        raise WireError(f"{what}: must be a number, got {x!r}")
+        return None
     try:
         return float(x)
-    except OverflowError:  # a JSON integer beyond float range
-        raise WireError(f"{what}: number out of range") from None
+    except OverflowError:
+        return None
 
 
-def decode(data: bytes) -> list[BearingMeasurement]:
-    """Parse one datagram. Raises WireError for malformed messages; values are NOT validated
-    here beyond types (a NaN or non-unit vector is returned and rejected by ``problem()``)."""
-    return decode_frame(data).measurements
-
-
-@dataclass(frozen=True)
-class WireFrame:
-    """A decoded datagram: the observer (``vehicle``), message time, frame and measurements
-    (which may be empty: a camera frame in which nothing was seen)."""
-
-    vehicle: int
-    t: float
-    frame: str
-    measurements: list
-
-
-def decode_frame(data: bytes) -> WireFrame:
-    """Like ``decode`` but keeps the message header, so an empty frame still names its observer."""
+def _parse(data) -> dict:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError(f"datagram must be bytes, got {type(data).__name__}", "bad_json")
     if len(data) > MAX_DATAGRAM:
-        raise WireError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
+        raise WireError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}", "oversize")
     try:
-        msg = json.loads(data.decode("utf-8"))
+        msg = json.loads(bytes(data).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise WireError(f"not UTF-8 JSON: {exc}") from None
+        raise WireError(f"not UTF-8 JSON: {exc}", "bad_json") from None
     except RecursionError:  # e.g. "[[[[...": nesting deeper than the parser's stack
-        raise WireError("not UTF-8 JSON: nested too deeply") from None
+        raise WireError("not UTF-8 JSON: nested too deeply", "bad_json") from None
+    except ValueError as exc:  # e.g. an integer literal with more digits than int() accepts
+        raise WireError(f"not UTF-8 JSON: {exc}", "bad_json") from None
     if not isinstance(msg, dict) or msg.get("type") != "bearings":
-        raise WireError("type: must be \"bearings\"")
-    if msg.get("v") != VERSION:
-        raise WireError(f"v: unsupported version {msg.get('v')!r} (expected {VERSION})")
+        raise WireError("type: must be \"bearings\"", "bad_type")
+    if msg.get("v") != VERSION or isinstance(msg.get("v"), bool):
+        raise WireError(f"v: unsupported version {msg.get('v')!r:.40} (expected {VERSION})", "bad_version")
+    return msg
+
+
+def decode_frame(data: bytes, *, observer: int | None = None, neighbours=None, now: float | None = None,
+                 max_age_s: float | None = None, max_future_s: float | None = None,
+                 unit_tol: float = 1e-3) -> WireFrame:
+    """Decode and validate one datagram.
+
+    ``observer``: the frame's ``vehicle`` must be this id ("wrong_observer"); ``neighbours``:
+    bearings to other ids are rejected ("unknown_neighbour"); ``now`` (UNIX s) with
+    ``max_age_s`` / ``max_future_s``: stamps older / further ahead are rejected ("stale" /
+    "future"), for the frame's ``t`` and every bearing's own ``t``. None skips that check.
+    """
+    msg = _parse(data)
     vehicle = msg.get("vehicle")
-    if not isinstance(vehicle, int) or isinstance(vehicle, bool):
-        raise WireError(f"vehicle: must be an integer agent id, got {vehicle!r}")
-    t = _num(msg.get("t"), "t")
+    if not _is_int(vehicle):
+        raise WireError(f"vehicle: must be an integer agent id, got {vehicle!r:.40}", "bad_id")
+    t = _to_float(msg.get("t"))
+    if t is None or not math.isfinite(t):
+        raise WireError(f"t: must be a finite number (UNIX s), got {msg.get('t')!r:.40}", "bad_timestamp")
     frame = msg.get("frame")
     if frame not in FRAMES:
-        raise WireError(f"frame: must be one of {FRAMES}, got {frame!r}")
+        raise WireError(f"frame: must be one of {FRAMES}, got {frame!r:.40}", "bad_frame")
     items = msg.get("bearings")
     if not isinstance(items, list):
-        raise WireError("bearings: must be a list")
-    out = []
+        raise WireError("bearings: must be a list", "bad_bearings")
+    if len(items) > MAX_BEARINGS:
+        raise WireError(f"bearings: {len(items)} bearings in one frame (at most {MAX_BEARINGS})", "bad_bearings")
+    seq = msg.get("seq")
+    if seq is not None and not (_is_int(seq) and 0 <= seq < 2 ** 63):
+        raise WireError(f"seq: must be an integer in [0, 2^63), got {seq!r:.40}", "bad_seq")
+    if observer is not None and vehicle != observer:
+        raise WireError(f"vehicle: frame of vehicle {vehicle} sent to the camera port of vehicle {observer}",
+                        "wrong_observer")
+    if now is not None and max_future_s is not None and t - now > max_future_s:
+        raise WireError(f"t: {t - now:.3f} s ahead of now (max {max_future_s})", "future")
+    if now is not None and max_age_s is not None and now - t > max_age_s:
+        raise WireError(f"t: {now - t:.3f} s old (max {max_age_s})", "stale")
+    ms, rejected = _bearings(items, vehicle, frame, t, neighbours, now, max_age_s, max_future_s, unit_tol)
+    return WireFrame(vehicle, t, frame, ms, rejected, seq)
+
+
+def _structure(it, k: int):
+    """Types of one bearing object: (id, u, t, sigma, cov, predicted) or a Rejection."""
+    if not isinstance(it, dict):
+        return Rejection(k, None, "bad_bearing", "must be an object")
+    nid = it.get("id")
+    if not _is_int(nid):
+        return Rejection(k, None, "bad_id", f"id: must be an integer agent id, got {nid!r:.40}")
+    u = it.get("u")
+    vec = [_to_float(x) for x in u] if isinstance(u, list) and len(u) == 3 else None
+    if vec is None or None in vec:
+        return Rejection(k, nid, "bad_shape", "u: must be a list of 3 numbers")
+    ts = _to_float(it["t"]) if "t" in it else None
+    if "t" in it and ts is None:
+        return Rejection(k, nid, "bad_timestamp", f"t: must be a number, got {it['t']!r:.40}")
+    sigma = _to_float(it["sigma"]) if "sigma" in it else None
+    if "sigma" in it and sigma is None:
+        return Rejection(k, nid, "bad_sigma", f"sigma: must be a number, got {it['sigma']!r:.40}")
+    cov = None
+    if "cov" in it:
+        c = it["cov"]
+        rows = [[_to_float(x) for x in r] if isinstance(r, list) and len(r) == 2 else None for r in c] \
+            if isinstance(c, list) and len(c) == 2 else None
+        if rows is None or None in rows or None in rows[0] + rows[1]:
+            return Rejection(k, nid, "bad_covariance", "cov: must be a 2x2 list of numbers")
+        cov = rows
+    pred = it.get("predicted", False)
+    if not isinstance(pred, bool):
+        return Rejection(k, nid, "bad_predicted", f"predicted: must be true or false, got {pred!r:.40}")
+    return nid, vec, ts, sigma, cov, pred
+
+
+def _bearings(items, vehicle, frame, t, neighbours, now, max_age_s, max_future_s, unit_tol):
+    rejected: list[Rejection] = []
+    parsed = []  # (index, id, u, t, sigma, cov, predicted)
     for k, it in enumerate(items):
-        if not isinstance(it, dict):
-            raise WireError(f"bearings[{k}]: must be an object")
-        nid = it.get("id")
-        if not isinstance(nid, int) or isinstance(nid, bool):
-            raise WireError(f"bearings[{k}].id: must be an integer agent id, got {nid!r}")
-        u = it.get("u")
-        if not isinstance(u, list) or len(u) != 3:
-            raise WireError(f"bearings[{k}].u: must be a list of 3 numbers")
-        vec = np.array([_num(x, f"bearings[{k}].u") for x in u])
-        sigma = _num(it["sigma"], f"bearings[{k}].sigma") if "sigma" in it else None
-        cov = None
-        if "cov" in it:
-            try:
-                cov = np.array(it["cov"], dtype=float)
-            except (TypeError, ValueError, OverflowError):
-                raise WireError(f"bearings[{k}].cov: must be a 2x2 list of numbers") from None
-            if cov.shape != (2, 2):
-                raise WireError(f"bearings[{k}].cov: must be 2x2")
-        ts = _num(it["t"], f"bearings[{k}].t") if "t" in it else t
-        out.append(BearingMeasurement(vehicle, nid, vec, frame, ts, sigma, cov, bool(it.get("predicted", False))))
-    return WireFrame(vehicle, t, frame, out)
+        s = _structure(it, k)
+        if isinstance(s, Rejection):
+            rejected.append(s)
+        else:
+            parsed.append((k,) + s)
+    if not parsed:
+        return [], tuple(rejected)
+    idx = np.array([p[0] for p in parsed])
+    ids = np.array([p[1] for p in parsed], dtype=object)  # JSON integers may exceed int64
+    u = np.array([p[2] for p in parsed], dtype=float)
+    ts = np.array([t if p[3] is None else p[3] for p in parsed], dtype=float)  # no own "t": the frame's
+    has_sigma = np.array([p[4] is not None for p in parsed])
+    sigma = np.array([p[4] if p[4] is not None else 0.0 for p in parsed], dtype=float)
+    has_cov = np.array([p[5] is not None for p in parsed])
+    cov = np.array([p[5] if p[5] is not None else [[0.0, 0.0], [0.0, 0.0]] for p in parsed], dtype=float)
+
+    # value checks, vectorised over the frame's bearings, in the order of BearingMeasurement.check()
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.all(np.isfinite(u), axis=1)
+        norm = np.linalg.norm(np.where(finite[:, None], u, 0.0), axis=1)
+        cov_finite = np.all(np.isfinite(cov), axis=(1, 2))
+        c = np.where(cov_finite[:, None, None], cov, 0.0)
+        scale = np.max(np.abs(c), axis=(1, 2))
+        off = 0.5 * (c[:, 0, 1] + c[:, 1, 0])
+        det = c[:, 0, 0] * c[:, 1, 1] - off * off
+        cov_ok = cov_finite & (np.abs(c[:, 0, 1] - c[:, 1, 0]) <= COV_SYMMETRY_TOL * scale) & \
+            (c[:, 0, 0] >= 0) & (c[:, 1, 1] >= 0) & (det >= -1e-12 * scale * scale)
+        bad = [("nan", ~finite, "u: not finite"),
+               ("zero", finite & (norm < 1e-9), "u: zero vector"),
+               ("non_unit", finite & (norm >= 1e-9) & (np.abs(norm - 1.0) > unit_tol), "u: not unit (norm {norm:.4g})"),
+               ("bad_timestamp", ~np.isfinite(ts), "t: not finite"),
+               ("bad_sigma", has_sigma & ~(np.isfinite(sigma) & (sigma >= 0)), "sigma: must be finite and >= 0, got {sigma}"),
+               ("bad_covariance", has_cov & ~cov_ok, "cov: not a finite symmetric positive semi-definite 2x2 matrix"),
+               ("self_bearing", np.array([a == vehicle for a in ids], bool), "id: the observer itself")]
+        if neighbours is not None:
+            known = set(int(a) for a in neighbours)
+            bad.append(("unknown_neighbour", np.array([a not in known for a in ids]), "id: not a neighbour"))
+        if now is not None and max_future_s is not None:
+            bad.append(("future", ts - now > max_future_s, "t: {ahead:.3f} s ahead of now"))
+        if now is not None and max_age_s is not None:
+            bad.append(("stale", now - ts > max_age_s, "t: {age:.3f} s old"))
+    masks = np.stack([m for _, m, _ in bad])
+    first = np.where(masks.any(axis=0), np.argmax(masks, axis=0), -1)
+    # duplicates: every bearing to an id that occurs more than once among the otherwise valid ones
+    ok = first < 0
+    vals, counts = np.unique(ids[ok].astype(str), return_counts=True) if ok.any() else ([], [])
+    dup_ids = {v for v, n in zip(vals, counts) if n > 1}
+    ms = []
+    for r in range(len(parsed)):
+        k, nid = int(idx[r]), parsed[r][1]
+        if first[r] >= 0:
+            reason, _, fmt = bad[first[r]]
+            detail = fmt.format(norm=norm[r], sigma=sigma[r], ahead=ts[r] - (now or 0.0), age=(now or 0.0) - ts[r])
+            rejected.append(Rejection(k, nid, reason, detail))
+        elif str(nid) in dup_ids:
+            rejected.append(Rejection(k, nid, "duplicate", f"id: {nid} appears more than once in the frame"))
+        else:
+            ms.append(BearingMeasurement(vehicle, int(nid), u[r], frame, float(ts[r]),
+                                         float(sigma[r]) if has_sigma[r] else None,
+                                         cov[r] if has_cov[r] else None, bool(parsed[r][6])))
+    rejected.sort(key=lambda j: j.index)
+    return ms, tuple(rejected)
