@@ -10,7 +10,7 @@ import sys
 SUBCOMMANDS = {
     "check": ("offboard.check", "validate a formation file or a drone config"),
     "reproduce": ("offboard.sim.reproduce", "reproduce the paper's simulation section"),
-    "sim": ("sim_bridge.cli", "run the MAVLink multi-vehicle simulator"),
+    "sim": ("offboard.sim.world_adapter", "run the MAVLink multi-vehicle simulator"),
     "run": ("offboard.daemon_cli", "run the per-drone formation daemon from a config"),
     "plot": ("offboard.plot", "plot flight logs"),
     "demo": ("offboard.demo", "fly a formation in the built-in simulator, one daemon per drone"),

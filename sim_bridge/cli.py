@@ -1,4 +1,5 @@
-"""``offboard sim``: run the PX4-like MAVLink multi-vehicle simulator until SIGINT/SIGTERM."""
+"""``python -m sim_bridge`` (and, with paper scenario files too, ``offboard sim``:
+offboard/sim/world_adapter.py): run the PX4-like MAVLink multi-vehicle simulator until SIGINT/SIGTERM."""
 
 from __future__ import annotations
 
@@ -11,11 +12,12 @@ import sys
 log = logging.getLogger("sim_bridge.cli")
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+WORLD_HELP = "world YAML (configs/worlds/: spawn, homes, estimate/delay/camera, wind, plants)"
+
+
+def add_arguments(p: argparse.ArgumentParser, scenario_help: str = WORLD_HELP) -> None:
     p.add_argument("--formation", required=True, help="formation YAML (e.g. configs/formations/cube.yaml)")
-    p.add_argument("--scenario", help="world YAML (configs/worlds/: spawn, homes, estimate/delay/camera, wind, "
-                        "plants) or a paper scenario file (configs/scenarios/: airborne at its start "
-                        "positions, its plant on the followers)")
+    p.add_argument("--scenario", help=scenario_help)
     p.add_argument("--speed", type=float, default=1.0, help="sim time per wall time (default 1.0 = real time)")
     p.add_argument("--port-offset", type=int, default=0, help="added to every PX4 SITL port (default 0)")
     p.add_argument("--no-estimate-error", action="store_true", help="telemetry reports the truth")
@@ -63,11 +65,13 @@ def port_table(sim) -> str:
     return "\n".join(rows)
 
 
-async def _main(args) -> int:
-    from offboard.formation_file import load_formation
+async def _main(args, load_world=None) -> int:
     from offboard.core.ports import PortPlan
+    from offboard.formation_file import load_formation
     from sim_bridge.server import SimBridge
-    from sim_bridge.world import WorldConfig, load_world
+    from sim_bridge.world_config import WorldConfig
+    if load_world is None:
+        from sim_bridge.world_loader import load_world
 
     formation = load_formation(args.formation)
     if args.scenario:
@@ -103,14 +107,15 @@ async def _main(args) -> int:
     return 0
 
 
-def run(args) -> int:
+def run(args, load_world=None) -> int:
+    """``load_world(path, formation) -> WorldConfig`` reads ``--scenario`` (default: world files only)."""
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if not (args.speed > 0):
         print(f"offboard sim: --speed must be > 0, got {args.speed}", file=sys.stderr)
         return 2
     try:
-        return asyncio.run(_main(args))
+        return asyncio.run(_main(args, load_world))
     except (OSError, ValueError) as exc:
         print(f"offboard sim: {exc}", file=sys.stderr)
         return 1

@@ -33,28 +33,42 @@ _X_E = 2.146193
 
 @dataclass(frozen=True)
 class EstimateParams:
-    """Estimate error model, per axis. Fitted to PX4 SIH (docs/simulator.md, "Fidelity to PX4 SIH").
+    """Estimate error model, per axis (n, e, d). Fitted to PX4 SIH in formation flight
+    (docs/simulator.md, "Fidelity to PX4 SIH"; benchmarks/px4_sitl/flight_errors.py).
 
+    Velocity error = a Gauss-Markov bias: std ``vel_bias_sigma`` north (and east unless
+    ``vel_bias_sigma_e``), ``vel_bias_sigma_z`` down; correlation times ``vel_bias_tau_s``
+    horizontal, ``vel_bias_tau_z_s`` down.
     Position error = a constant per-vehicle offset (the EKF origin's error; std
-    ``pos_offset_sigma_m`` horizontal, ``pos_offset_sigma_z_m`` vertical) + a Gauss-Markov bias
-    (std ``pos_bias_sigma_m`` horizontal, ``height_extra`` times that vertical, correlation time
-    ``pos_bias_tau_s``). Velocity error = a Gauss-Markov bias (std ``vel_bias_sigma`` horizontal,
-    ``vel_bias_sigma_z`` vertical, correlation times ``vel_bias_tau_s`` / ``vel_bias_tau_z_s``).
+    ``pos_offset_sigma_m`` horizontal, ``pos_offset_sigma_z_m`` down) + the velocity bias
+    integrated with a leak (the EKF integrates its velocity error, GPS pulls the position back:
+    p' = v_bias - p / T, T = ``pos_follows_vel_s`` horizontal, ``pos_follows_vel_z_s`` down; 0 =
+    not coupled) + an independent Gauss-Markov bias (std ``pos_bias_sigma_m`` horizontal,
+    ``height_extra`` times that down, correlation time ``pos_bias_tau_s``).
+    ``common_share`` (n, e, d): share of each Gauss-Markov bias's variance that all vehicles of a
+    world have in common (PX4 SIH instances draw their sensor noise from the same unseeded
+    sequence); ``offset_common_share`` the same for the offsets. Only the rest differs between
+    vehicles, and only that moves bearings.
     ``bias_order`` 2: white noise through two equal first-order lags (autocorrelation
     (1 + t/T) exp(-t/T), spectrum ~f^-4, as PX4's EKF output); 1: one lag (exp(-t/tau)). Either
     way tau is the 1/e time of the autocorrelation. White noise is drawn per ``estimate`` call
     (one telemetry sample)."""
 
     enabled: bool = True
-    pos_bias_sigma_m: float = 0.12
-    height_extra: float = 1.45
-    pos_bias_tau_s: float = 3.2
-    pos_offset_sigma_m: float = 0.16
-    pos_offset_sigma_z_m: float = 0.33
-    vel_bias_sigma: float = 0.185
-    vel_bias_sigma_z: float = 0.16
-    vel_bias_tau_s: float = 2.4
-    vel_bias_tau_z_s: float = 3.4
+    pos_bias_sigma_m: float = 0.06
+    height_extra: float = 3.0
+    pos_bias_tau_s: float = 4.0
+    pos_offset_sigma_m: float = 0.03
+    pos_offset_sigma_z_m: float = 0.36
+    vel_bias_sigma: float = 0.14
+    vel_bias_sigma_e: float | None = 0.37
+    vel_bias_sigma_z: float = 0.165
+    vel_bias_tau_s: float = 4.6
+    vel_bias_tau_z_s: float = 4.2
+    pos_follows_vel_s: float = 0.75
+    pos_follows_vel_z_s: float = 1.0
+    common_share: tuple[float, float, float] = (0.3, 0.7, 0.6)
+    offset_common_share: tuple[float, float, float] = (0.1, 0.8, 0.5)
     bias_order: int = 2
     pos_noise_m: float = 0.002
     vel_noise: float = 0.01
@@ -62,34 +76,54 @@ class EstimateParams:
     def __post_init__(self) -> None:
         _check_nonneg(self, ("pos_bias_sigma_m", "height_extra", "pos_bias_tau_s", "pos_offset_sigma_m",
                              "pos_offset_sigma_z_m", "vel_bias_sigma", "vel_bias_sigma_z", "vel_bias_tau_s",
-                             "vel_bias_tau_z_s", "pos_noise_m", "vel_noise"))
+                             "vel_bias_tau_z_s", "pos_follows_vel_s", "pos_follows_vel_z_s", "pos_noise_m",
+                             "vel_noise"))
+        if self.vel_bias_sigma_e is not None:
+            _check_nonneg(self, ("vel_bias_sigma_e",))
         if min(self.pos_bias_tau_s, self.vel_bias_tau_s, self.vel_bias_tau_z_s) <= 0:
             raise ValueError("EstimateParams: pos_bias_tau_s, vel_bias_tau_s and vel_bias_tau_z_s must be > 0")
         if self.bias_order not in (1, 2):
             raise ValueError(f"EstimateParams.bias_order: must be 1 or 2, got {self.bias_order!r}")
+        for name in ("common_share", "offset_common_share"):
+            v = getattr(self, name)
+            if not (len(v) == 3 and all(isinstance(x, (int, float)) and 0.0 <= x <= 1.0 for x in v)):
+                raise ValueError(f"EstimateParams.{name}: must be three numbers in [0, 1] (n, e, d), got {v!r}")
 
     @classmethod
     def off(cls) -> "EstimateParams":
         return cls(enabled=False)
 
+    def vel_sigma(self) -> np.ndarray:
+        e = self.vel_bias_sigma if self.vel_bias_sigma_e is None else self.vel_bias_sigma_e
+        return np.array([self.vel_bias_sigma, e, self.vel_bias_sigma_z])
+
 
 class _GaussMarkov:
     """(n, 3) stationary Gauss-Markov processes with per-axis std ``sigma`` and 1/e time ``tau``
-    (3,), order 1 or 2 (EstimateParams), started in the stationary distribution."""
+    (3,), order 1 or 2 (EstimateParams), started in the stationary distribution; a share
+    ``common`` (3,) of each axis's variance is one process all n rows have in common."""
 
-    def __init__(self, n: int, sigma: np.ndarray, tau: np.ndarray, order: int, rng: np.random.Generator):
-        self.order, self.rng = order, rng
+    def __init__(self, n: int, sigma: np.ndarray, tau: np.ndarray, order: int, rng: np.random.Generator,
+                 common: np.ndarray | None = None):
+        self.order, self.rng, self.n = order, rng, n
+        c = np.zeros(3) if common is None else np.asarray(common, dtype=float)
+        self.w_own, self.w_common = np.sqrt(1.0 - c), np.sqrt(c)
         self.tc = np.asarray(tau, dtype=float) / (1.0 if order == 1 else _X_E)
         self.s1 = sigma * (1.0 if order == 1 else math.sqrt(2.0))  # std of the first stage
-        self.x1 = self.s1 * rng.standard_normal((n, 3))
+        m = n + 1  # row n: the common process
+        self.x1 = self.s1 * rng.standard_normal((m, 3))
         # second stage: variance s1^2 / 2, covariance with the first stage s1^2 / 2
-        self.x = self.x1 if order == 1 else 0.5 * self.x1 + 0.5 * self.s1 * rng.standard_normal((n, 3))
+        self._x = self.x1 if order == 1 else 0.5 * self.x1 + 0.5 * self.s1 * rng.standard_normal((m, 3))
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.w_own * self._x[:self.n] + self.w_common * self._x[self.n]
 
     def update(self, dt: float) -> None:
         phi = np.exp(-dt / self.tc)
         if self.order == 2:
-            self.x *= phi
-            self.x += (1.0 - phi) * self.x1
+            self._x *= phi
+            self._x += (1.0 - phi) * self.x1
         self.x1 *= phi
         self.x1 += self.s1 * np.sqrt(1.0 - phi * phi) * self.rng.standard_normal(self.x1.shape)
 
@@ -105,16 +139,20 @@ class EstimateModel:
         P = self.params
         self._pending_dt = 0.0
         pos_sigma = np.array([P.pos_bias_sigma_m, P.pos_bias_sigma_m, P.pos_bias_sigma_m * P.height_extra])
-        vel_sigma = np.array([P.vel_bias_sigma, P.vel_bias_sigma, P.vel_bias_sigma_z])
         self.pos_offset = np.zeros((self.n, 3))
         if P.enabled:  # start in the stationary distribution, so statistics hold from t = 0
-            self.pos_offset = (np.array([P.pos_offset_sigma_m, P.pos_offset_sigma_m, P.pos_offset_sigma_z_m])
-                               * self.rng.standard_normal((self.n, 3)))
-            self._pos = _GaussMarkov(self.n, pos_sigma, np.full(3, P.pos_bias_tau_s), P.bias_order, self.rng)
+            off_sigma = np.array([P.pos_offset_sigma_m, P.pos_offset_sigma_m, P.pos_offset_sigma_z_m])
+            oc = np.asarray(P.offset_common_share, dtype=float)
+            self.pos_offset = off_sigma * (np.sqrt(1.0 - oc) * self.rng.standard_normal((self.n, 3))
+                                           + np.sqrt(oc) * self.rng.standard_normal(3))
+            self._pos = _GaussMarkov(self.n, pos_sigma, np.full(3, P.pos_bias_tau_s), P.bias_order, self.rng,
+                                     P.common_share)
             vel_tau = np.array([P.vel_bias_tau_s, P.vel_bias_tau_s, P.vel_bias_tau_z_s])
-            self._vel = _GaussMarkov(self.n, vel_sigma, vel_tau, P.bias_order, self.rng)
-            self.pos_bias = self.pos_offset + self._pos.x
+            self._vel = _GaussMarkov(self.n, P.vel_sigma(), vel_tau, P.bias_order, self.rng, P.common_share)
+            self._follow_t = np.array([P.pos_follows_vel_s, P.pos_follows_vel_s, P.pos_follows_vel_z_s])
             self.vel_bias = self._vel.x
+            self._follow = self._follow_t * self.vel_bias  # near its stationary state (T << tau)
+            self.pos_bias = self.pos_offset + self._follow + self._pos.x
         else:
             self.pos_bias = np.zeros((self.n, 3))
             self.vel_bias = np.zeros((self.n, 3))
@@ -134,8 +172,13 @@ class EstimateModel:
         dt, self._pending_dt = self._pending_dt, 0.0
         self._pos.update(dt)
         self._vel.update(dt)
-        self.pos_bias = self.pos_offset + self._pos.x
         self.vel_bias = self._vel.x
+        # p' = v - p / T, exact for v constant over dt; T = 0: not coupled
+        T = self._follow_t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            phi = np.where(T > 0, np.exp(-dt / np.where(T > 0, T, 1.0)), 0.0)
+        self._follow = phi * self._follow + T * (1.0 - phi) * self.vel_bias
+        self.pos_bias = self.pos_offset + self._follow + self._pos.x
 
     def bias(self) -> tuple[np.ndarray, np.ndarray]:
         """(position bias incl. the offset (n, 3), velocity bias (n, 3)): the smooth part the

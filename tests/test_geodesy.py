@@ -5,7 +5,7 @@ import math
 import numpy as np
 
 from offboard.core.geodesy import EARTH_RADIUS_M, GeoReference
-from sim_bridge.world import geodetic_to_ned, ned_to_geodetic
+from sim_bridge.world_config import geodetic_to_ned, ned_to_geodetic
 
 
 def test_round_trip_and_px4_radius():

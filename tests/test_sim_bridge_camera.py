@@ -11,7 +11,7 @@ from offboard.formation import bearings
 from offboard.formation_file import load_formation
 from sim_bridge.camera import Camera, CameraParams, perturb
 from sim_bridge.dynamics import attitude_matrix, quaternion_to_rotation, rotation_to_quaternion
-from sim_bridge.world import airborne_layout, shape_ned
+from offboard.core.layout import lift, shape_ned
 
 T0 = 1_765_678_000.0  # a UNIX time
 
@@ -36,7 +36,7 @@ def frames(cam, t):
 
 
 def scene(formation, rng):
-    pos = airborne_layout(shape_ned(formation), 5.0) + rng.normal(scale=0.3, size=(formation.n, 3))
+    pos = lift(shape_ned(formation), 5.0) + rng.normal(scale=0.3, size=(formation.n, 3))
     return pos, random_attitudes(formation.n, rng)
 
 
@@ -64,7 +64,7 @@ def test_noise_free_bearings_are_the_true_unit_bearings(cube, frame):
 
 def test_two_dimensional_formation_flies_embedded(pentagon):
     rng = np.random.default_rng(1)
-    pos = airborne_layout(shape_ned(pentagon), 5.0)
+    pos = lift(shape_ned(pentagon), 5.0)
     q = np.tile([1.0, 0, 0, 0], (pentagon.n, 1))
     cam = Camera(pentagon, CameraParams(noise_deg=0.0, latency_s=0.0, frame="ned"), rng)
     cam.capture(T0, pos, q)

@@ -14,7 +14,8 @@ from sim_bridge.estimator import DelayLine, DelayParams, EstimateModel, Estimate
 from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind, quaternion_to_rotation
 from sim_bridge.position_control import G, VehicleLimits
 from sim_bridge.wind import Wind
-from sim_bridge.world import WorldConfig, geodetic_to_ned, ned_to_geodetic
+from sim_bridge.world_config import WorldConfig, geodetic_to_ned, ned_to_geodetic
+from sim_bridge.world_loader import load_world
 
 DT = 0.004  # the server's 250 Hz physics step
 V, P, A = SetpointKind.VELOCITY, SetpointKind.POSITION, SetpointKind.ACCELERATION
@@ -496,7 +497,7 @@ def test_world_yaml_loads_and_errors_name_file_line_field(tmp_path):
         plant: {model: double_integrator}
         plants: {3: none}
         """))
-    w = WorldConfig.from_yaml(good, f)
+    w = load_world(good, f)
     assert w.seed == 4 and w.origin == (47.0, 8.0, 400.0)
     assert w.spawn_ned[:, 2].max() == pytest.approx(-7.0) and all(w.airborne)
     assert not w.estimate.enabled and w.delay.delay_s_xy == 0.1 and w.camera.range_m == 30
@@ -508,7 +509,7 @@ def test_world_yaml_loads_and_errors_name_file_line_field(tmp_path):
     mixed = tmp_path / "mixed.yaml"
     mixed.write_text("spawn:\n  shape: positions\n  airborne: {3: true}\n  positions: {1: [0, 0, 0], 2: [0, 3, 0], "
                      "3: [3, 0, -4], 4: [3, 3, 0], 5: [6, 0, 0], 6: [6, 3, 0]}\n")
-    m = WorldConfig.from_yaml(mixed, f)
+    m = load_world(mixed, f)
     assert m.airborne == (False, False, True, False, False, False) and m.spawn_ned[2, 2] == -4.0
     fleet, _ = m.make_fleet()
     assert list(fleet.landed) == [True, True, False, True, True, True]
@@ -526,4 +527,4 @@ def test_world_yaml_loads_and_errors_name_file_line_field(tmp_path):
                         ("plant:\n  model: paper\n  b: sideways\n", r"bad.yaml:3: plant.b")]:
         bad.write_text(text)
         with pytest.raises(ConfigError, match=where):
-            WorldConfig.from_yaml(bad, f)
+            load_world(bad, f)

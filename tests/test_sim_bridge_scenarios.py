@@ -20,7 +20,8 @@ from offboard.formation_file import load_formation
 from offboard.sim.scenario import load_scenario
 from offboard.yamlfile import ConfigError
 from sim_bridge.server import SimBridge
-from sim_bridge.world import WorldConfig, geodetic_to_ned, is_paper_scenario, load_world
+from offboard.sim.world_adapter import is_paper_scenario, load_world, world_from_scenario
+from sim_bridge.world_config import WorldConfig, geodetic_to_ned
 
 ROOT = Path(__file__).resolve().parents[1]
 CUBE = ROOT / "configs" / "formations" / "cube.yaml"
@@ -78,8 +79,8 @@ def test_paper_scenario_spawn_is_its_start_in_ned():
 
 def test_scenario_low_starts_are_lifted_and_mismatch_is_a_located_error(tmp_path):
     sc = load_scenario(ROOT / "configs/scenarios/case1_static.yaml")
-    w = WorldConfig.from_scenario(sc, min_altitude_m=5.0)  # lowest (z = 2 ENU) lifted by 3 m
-    base = WorldConfig.from_scenario(sc)
+    w = world_from_scenario(sc, min_altitude_m=5.0)  # lowest (z = 2 ENU) lifted by 3 m
+    base = world_from_scenario(sc)
     assert np.allclose(w.spawn_ned - base.spawn_ned, [0, 0, -3.0])
     with pytest.raises(ConfigError, match=r"case3_comparison\.yaml:\d+: formation: agents"):
         load_world(ROOT / "configs/scenarios/case3_comparison.yaml", load_formation(CUBE))

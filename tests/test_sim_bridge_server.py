@@ -298,7 +298,7 @@ async def test_setpoint_masks_accepted_and_rejected(rig):
 
 
 async def test_body_frame_velocity_is_rotated_by_attitude(tmp_path, port_plan):
-    from sim_bridge.world import WorldConfig
+    from sim_bridge.world_config import WorldConfig
     f = trio(tmp_path)
     world = WorldConfig.default(f, airborne=True)
     world = dataclasses.replace(world, yaw=(math.pi / 2, 0.0, 0.0))
@@ -455,7 +455,7 @@ async def test_camera_datagrams_and_truthful_telemetry_without_estimate_error(tm
 
 
 async def test_position_setpoints_are_in_each_vehicles_local_frame(tmp_path, port_plan):
-    from sim_bridge.world import WorldConfig
+    from sim_bridge.world_config import WorldConfig
     f = trio(tmp_path)
     world = WorldConfig.default(f, airborne=True)
     async with SimBridge(f, world, port_plan, speed=3.0, camera=False, estimate_error=False) as sim:

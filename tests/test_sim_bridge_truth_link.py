@@ -20,7 +20,8 @@ from offboard.formation_file import load_formation
 from offboard.geodesy import GeoReference
 from offboard.ports import PortPlan, find_free_offset
 from sim_bridge.server import SimBridge
-from sim_bridge.world import WorldConfig, load_world
+from sim_bridge.world_config import WorldConfig
+from sim_bridge.world_loader import load_world
 
 ROOT = Path(__file__).resolve().parents[1]
 TRIANGLE = """name: tri
@@ -159,7 +160,7 @@ async def test_offboard_camera_truth_bearings_from_the_simulator(tmp_path):
 def test_world_yaml_ground_points_in_formation_order(tmp_path):
     import pytest
 
-    from offboard.yamlfile import ConfigError
+    from offboard.core.configfile import ConfigError
     _, f = _formation(tmp_path)
     p = tmp_path / "w.yaml"
     p.write_text("spawn: {positions: [[4, 0], [4, 4, 0], [-2, 5]]}\nparams: {COM_OBL_RC_ACT: 5, MPC_XY_VEL_MAX: 8}\n")
