@@ -96,6 +96,7 @@ BAD_BEARINGS = [
     ({"id": 3, "u": [1, 0, 0], "cov": [[-1, 0], [0, -1]]}, "bad_covariance"),  # finite, not PSD
     ({"id": 3, "u": [1, 0, 0], "cov": [[1, 2], [2, 1]]}, "bad_covariance"),  # det < 0
     ({"id": 3, "u": [1, 0, 0], "cov": [[1, 0.5], [0, 1]]}, "bad_covariance"),  # not symmetric
+    ({"id": 3, "u": [1, 0, 0], "cov": [[0, 3e-205], [3e-205, 0]]}, "bad_covariance"),  # det underflows (hypothesis)
     ({"id": 3, "u": [1, 0, 0], "cov": [[float("inf"), 0], [0, 1]]}, "bad_covariance"),
     ({"id": 3, "u": [1, 0, 0], "predicted": 1}, "bad_predicted"),
     ({"id": 3, "u": [1, 0, 0], "predicted": "yes"}, "bad_predicted"),

@@ -256,10 +256,11 @@ def _bearings(items, vehicle, frame, t, neighbours, now, max_age_s, max_future_s
         cov_finite = np.all(np.isfinite(cov), axis=(1, 2))
         c = np.where(cov_finite[:, None, None], cov, 0.0)
         scale = np.max(np.abs(c), axis=(1, 2))
-        off = 0.5 * (c[:, 0, 1] + c[:, 1, 0])
-        det = c[:, 0, 0] * c[:, 1, 1] - off * off
+        n = c / np.where(scale > 0, scale, 1.0)[:, None, None]  # scaled: tiny entries must not underflow
+        off = 0.5 * (n[:, 0, 1] + n[:, 1, 0])
+        det = n[:, 0, 0] * n[:, 1, 1] - off * off
         cov_ok = cov_finite & (np.abs(c[:, 0, 1] - c[:, 1, 0]) <= COV_SYMMETRY_TOL * scale) & \
-            (c[:, 0, 0] >= 0) & (c[:, 1, 1] >= 0) & (det >= -1e-12 * scale * scale)
+            (c[:, 0, 0] >= 0) & (c[:, 1, 1] >= 0) & (det >= -1e-12)
         bad = [("nan", ~finite, "u: not finite"),
                ("zero", finite & (norm < 1e-9), "u: zero vector"),
                ("non_unit", finite & (norm >= 1e-9) & (np.abs(norm - 1.0) > unit_tol), "u: not unit (norm {norm:.4g})"),

@@ -74,8 +74,9 @@ def covariance_problem(c: np.ndarray) -> str | None:
     scale = float(np.max(np.abs(c)))
     if abs(c[0, 1] - c[1, 0]) > COV_SYMMETRY_TOL * scale:
         return f"covariance is not symmetric ({c[0, 1]:.3g} vs {c[1, 0]:.3g})"
-    off = 0.5 * (c[0, 1] + c[1, 0])
-    det = c[0, 0] * c[1, 1] - off * off
-    if c[0, 0] < 0 or c[1, 1] < 0 or det < -1e-12 * scale * scale:
+    n = c / scale if scale > 0 else c  # scaled to 1: the determinant of tiny entries must not underflow to 0
+    off = 0.5 * (n[0, 1] + n[1, 0])
+    det = n[0, 0] * n[1, 1] - off * off
+    if c[0, 0] < 0 or c[1, 1] < 0 or det < -1e-12:
         return f"covariance is not positive semi-definite (diagonal {c[0, 0]:.3g}, {c[1, 1]:.3g}, determinant {det:.3g})"
     return None
