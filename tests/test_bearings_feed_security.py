@@ -1,0 +1,191 @@
+"""The bearing feed's network edge over real UDP sockets: loopback bind by default, the sender
+allow-list, HMAC-SHA256 authenticated frames (key file permissions, unauthenticated / wrong-key /
+replayed frames rejected and counted), and the sender example of docs/bearings.md run as written."""
+
+import asyncio
+import json
+import os
+import re
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offboard.bearings.sources import (AUTH_MAGIC, BearingFeedSecurity, KeyFileError, UdpBearingSource, load_key,
+                                       sign)
+from offboard.core.bearing_wire import encode
+
+ROOT = Path(__file__).resolve().parents[1]
+KEY = bytes(range(32))
+
+
+def key_file(tmp_path, mode=0o600, text=None, name="drone1.key") -> Path:
+    p = tmp_path / name
+    p.write_text(KEY.hex() + "\n" if text is None else text)
+    os.chmod(p, mode)
+    return p
+
+
+def frame(t=None, seq=None, vehicle=1, ids=(2,)):
+    return encode(vehicle, time.time() if t is None else t, "ned", list(ids), np.tile([1.0, 0.0, 0.0], (len(ids), 1)),
+                  seq=seq)
+
+
+async def settle(src, n, timeout=3.0):
+    t0 = time.time()
+    while src.stats["datagrams"] < n and time.time() - t0 < timeout:
+        await asyncio.sleep(0.01)
+    assert src.stats["datagrams"] == n, src.stats
+
+
+def frames_queued(src) -> list:
+    out = []
+    q = src._queue._q
+    while not q.empty():
+        out.append(q.get_nowait())
+    return out
+
+
+def sender(host="127.0.0.1") -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind((host, 0))
+    return s
+
+
+async def test_binds_to_loopback_by_default():
+    async with UdpBearingSource(port=0) as src:
+        assert src._sock.getsockname()[0] == "127.0.0.1"
+    assert BearingFeedSecurity().bind == "127.0.0.1"
+
+
+async def test_only_allowed_senders_are_heard():
+    sec = BearingFeedSecurity(allowed_senders=("127.0.0.2", "127.0.1.0/24"))
+    async with UdpBearingSource(port=0, observer_id=1, security=sec) as src:
+        a, b, c = sender("127.0.0.1"), sender("127.0.0.2"), sender("127.0.1.7")
+        for s in (a, b, c):
+            s.sendto(frame(), ("127.0.0.1", src.port))
+        await settle(src, 3)
+        assert src.rejected_frames == {"not_allowed": 1} and "127.0.0.1" in src.last_error
+        assert src.stats["frames"] == 2 and len(frames_queued(src)) == 2
+        for s in (a, b, c):
+            s.close()
+
+
+def test_key_file_must_be_owner_only(tmp_path):
+    assert load_key(key_file(tmp_path)) == KEY
+    assert load_key(key_file(tmp_path, 0o400, name="ro.key")) == KEY
+    for mode in (0o640, 0o604, 0o660, 0o644):
+        p = key_file(tmp_path, mode, name=f"k{mode:o}.key")
+        with pytest.raises(KeyFileError, match=re.escape(str(p)) + f".*permissions {mode:04o}.*chmod 600"):
+            load_key(p)
+    with pytest.raises(KeyFileError, match="missing.key"):
+        load_key(tmp_path / "missing.key")
+    with pytest.raises(KeyFileError, match="hex"):
+        load_key(key_file(tmp_path, text="not a key", name="text.key"))
+    with pytest.raises(KeyFileError, match="too short"):
+        load_key(key_file(tmp_path, text="abcd", name="short.key"))
+    # the source refuses to start with a group-readable key: the error names the file
+    p = key_file(tmp_path, 0o644, name="open.key")
+    with pytest.raises(KeyFileError, match=re.escape(str(p))):
+        UdpBearingSource(port=0, security=BearingFeedSecurity(key_file=str(p), require_auth=True))
+
+
+@pytest.mark.parametrize("kw,field", [
+    (dict(bind="localhost"), "bearings.bind"),
+    (dict(bind="10.0.0.300"), "bearings.bind"),
+    (dict(allowed_senders="10.0.0.1"), "bearings.allowed_senders"),
+    (dict(allowed_senders=("10.0.0.1", "camera")), r"bearings.allowed_senders\[1\]"),
+    (dict(require_auth=True), "bearings.require_auth"),
+    (dict(require_auth="yes", key_file="k"), "bearings.require_auth"),
+    (dict(replay_window_s=0), "bearings.replay_window_s"),
+    (dict(replay_window_s=float("nan")), "bearings.replay_window_s"),
+    (dict(key_file=""), "bearings.key_file"),
+])
+def test_security_settings_name_the_bad_field(kw, field):
+    with pytest.raises(ValueError, match=field):
+        BearingFeedSecurity(**kw)
+
+
+def test_security_from_yaml_keys():
+    sec = BearingFeedSecurity.from_dict({"bind": "0.0.0.0", "allowed_senders": ["192.168.1.20"], "key_file": "/k",
+                                         "require_auth": True, "replay_window_s": 1.0})
+    assert sec.allowed_senders == ("192.168.1.20",) and sec.require_auth
+    with pytest.raises(ValueError, match="bearings.allowed_sender: unknown key"):
+        BearingFeedSecurity.from_dict({"allowed_sender": []})
+
+
+async def test_authenticated_feed_rejects_and_counts_unsigned_wrong_key_and_replayed(tmp_path):
+    sec = BearingFeedSecurity(key_file=str(key_file(tmp_path)), require_auth=True, replay_window_s=1.0)
+    async with UdpBearingSource(port=0, observer_id=1, security=sec) as src:
+        tx, dst = sender(), ("127.0.0.1", src.port)
+        now = time.time()
+        good = sign(KEY, frame(now, seq=10))
+        sends = [
+            frame(now, seq=11),                                  # unauthenticated
+            sign(bytes(32), frame(now, seq=12)),                 # wrong key
+            good[:-1] + bytes([good[-1] ^ 1]),                   # tampered payload
+            AUTH_MAGIC + b"short",                               # truncated tag
+            sign(KEY, frame(now, seq=None)),                     # no seq: cannot be replay-checked
+            sign(KEY, frame(now, seq=13, vehicle=2)),            # valid signature, invalid frame
+            good,                                                # accepted (seq 10: 13 did not advance it)
+            good,                                                # the same datagram again: replayed
+            sign(KEY, frame(now, seq=9)),                        # older counter: replayed
+            sign(KEY, frame(now - 5.0, seq=20)),                 # outside the replay window
+            sign(KEY, frame(now, seq=21)),                       # accepted
+        ]
+        for d in sends:
+            tx.sendto(d, dst)
+        await settle(src, len(sends))
+        assert src.rejected_frames == {"unauthenticated": 1, "bad_signature": 3, "replayed": 4,
+                                       "wrong_observer": 1}, src.rejected_frames
+        assert src.stats["frames"] == 2 and len(frames_queued(src)) == 2
+        tx.close()
+
+
+async def test_optional_auth_accepts_unsigned_but_still_checks_signed(tmp_path):
+    sec = BearingFeedSecurity(key_file=str(key_file(tmp_path)), require_auth=False)
+    async with UdpBearingSource(port=0, observer_id=1, security=sec) as src:
+        tx, dst = sender(), ("127.0.0.1", src.port)
+        tx.sendto(frame(), dst)
+        tx.sendto(sign(bytes(32), frame(seq=1)), dst)
+        tx.sendto(sign(KEY, frame(seq=2)), dst)
+        await settle(src, 3)
+        assert src.rejected_frames == {"bad_signature": 1} and src.stats["frames"] == 2
+        tx.close()
+
+
+def _doc_sender() -> str:
+    text = (ROOT / "docs" / "bearings.md").read_text()
+    m = re.search(r"### Authenticated sender.*?```python\n(.*?)```", text, re.S)
+    assert m, "docs/bearings.md: section 'Authenticated sender' with a python block"
+    return m.group(1)
+
+
+async def test_the_documented_sender_reaches_an_authenticated_feed(tmp_path):
+    code = _doc_sender()
+    assert len(code.strip().splitlines()) <= 10
+    assert set(re.findall(r"^import (.*)$", code, re.M)[0].replace(" ", "").split(",")) <= {"hmac", "json", "socket", "time"}
+    kf = key_file(tmp_path, name="drone3.key")
+    sec = BearingFeedSecurity(key_file=str(kf), require_auth=True, allowed_senders=("127.0.0.1",))
+    async with UdpBearingSource(port=0, observer_id=3, security=sec) as src:
+        code = code.replace("/etc/offboard/drone3.key", str(kf)).replace('"192.168.1.50", 15542', f'"127.0.0.1", {src.port}')
+
+        class Done(Exception):
+            pass
+
+        calls = []
+
+        def detect():
+            if len(calls) == 3:
+                raise Done
+            calls.append(1)
+            time.sleep(0.01)
+            return [(2, (1.0, 0.0, 0.0)), (4, (0.0, 1.0, 0.0))]
+
+        with pytest.raises(Done):
+            exec(code, {"detect": detect})
+        await settle(src, 3)
+        got = frames_queued(src)
+        assert src.rejected_total == 0 and len(got) == 3 and [m.neighbour for m in got[0]] == [2, 4]
