@@ -6,7 +6,7 @@ Pure numpy, no I/O. Two parts:
   and a separate vertical limit, for velocity and acceleration), the geofence box and the
   non-finite guard. It never returns a setpoint with a non-finite number in it.
 - ``Supervisor``: the daemon's flight-state machine for the failure paths (bearing loss, too few
-  neighbours, link loss, geofence). It turns observations into a ``Mode`` and reports each
+  neighbours, link loss, geofence, leaving OFFBOARD). It turns observations into a ``Mode`` and reports each
   transition once with its reason; the daemon logs it and acts.
 
 Frames: everything is local NED (metres, m/s, m/s^2), the MAVLink layer's frame.
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-KINDS = ("velocity", "acceleration", "position", "position_velocity")
+from .core.setpoint import KINDS, Setpoint  # noqa: F401  (the one Setpoint type)
 
 
 @dataclass(frozen=True)
@@ -61,45 +61,6 @@ class Geofence:
     def contains(self, p) -> bool:
         p = np.asarray(p, float)
         return bool(np.all(np.isfinite(p)) and np.all(p >= self.lo()) and np.all(p <= self.hi()))
-
-
-@dataclass(frozen=True)
-class Setpoint:
-    """One setpoint to send: ``kind`` in KINDS; vectors (3,) local NED or None where unused."""
-
-    kind: str
-    position: np.ndarray | None = None
-    velocity: np.ndarray | None = None
-    acceleration: np.ndarray | None = None
-
-    @staticmethod
-    def vel(v) -> "Setpoint":
-        return Setpoint("velocity", velocity=np.asarray(v, float).reshape(3))
-
-    @staticmethod
-    def acc(a) -> "Setpoint":
-        return Setpoint("acceleration", acceleration=np.asarray(a, float).reshape(3))
-
-    @staticmethod
-    def pos(p) -> "Setpoint":
-        return Setpoint("position", position=np.asarray(p, float).reshape(3))
-
-    @staticmethod
-    def pos_vel(p, v) -> "Setpoint":
-        return Setpoint("position_velocity", position=np.asarray(p, float).reshape(3),
-                        velocity=np.asarray(v, float).reshape(3))
-
-    def vector(self) -> np.ndarray:
-        """The setpoint's main vector (what the log records)."""
-        if self.kind == "velocity":
-            return self.velocity
-        if self.kind == "acceleration":
-            return self.acceleration
-        return self.position
-
-    def finite(self) -> bool:
-        vs = [x for x in (self.position, self.velocity, self.acceleration) if x is not None]
-        return bool(vs) and all(np.asarray(x).shape == (3,) and np.all(np.isfinite(x)) for x in vs)
 
 
 def saturate(x: np.ndarray, max_norm: float, max_vertical: float) -> np.ndarray:
@@ -231,6 +192,9 @@ class Supervisor:
     ``bearing_loss_s``: a follower whose valid neighbour bearings have been fewer than
     ``min_neighbours`` for this long holds position; it resumes once enough are back.
     ``link_loss_s``: no HEARTBEAT for this long -> LINK_LOST (stop streaming).
+    OFFBOARD exits in flight (``offboard``): after a gap in our own stream (a blocked loop) or a
+    stall of the sender, re-enter OFFBOARD; otherwise, out of OFFBOARD for longer than
+    ``max(2 s, 2/3 link_loss_s)``, the vehicle is under external control and the daemon stops.
     """
 
     bearing_loss_s: float
@@ -239,6 +203,12 @@ class Supervisor:
     mode: Mode = Mode.CONNECTING
     transitions: list[Transition] = field(default_factory=list)
     _short_since: float | None = None
+    _last_tick: float = -1e9  # monotonic time of the last flight tick
+    _own_gap_at: float = -1e9  # when our own setpoint stream last had a gap > OWN_GAP_S
+    _not_offboard_since: float | None = None
+
+    OWN_GAP_S = 0.5  # a tick this late means our own stream had a gap PX4 may have failed over on
+    OWN_GAP_MEMORY_S = 5.0  # a mode change this soon after such a gap is ours to undo
 
     def to(self, now: float, new: Mode, reason: str) -> Transition | None:
         if new == self.mode:
@@ -254,6 +224,33 @@ class Supervisor:
             return None
         if not (heartbeat_age <= self.link_loss_s):  # also catches NaN
             return self.to(now, Mode.LINK_LOST, f"no HEARTBEAT or telemetry for {heartbeat_age:.1f} s (> {self.link_loss_s:g} s)")
+        return None
+
+    def begin_flight(self, mono: float) -> None:
+        """Call when the flight loop starts (after every OFFBOARD entry); ``mono`` monotonic s."""
+        self._last_tick, self._own_gap_at, self._not_offboard_since = mono, -1e9, None
+
+    def offboard(self, now: float, mono: float, vehicle_mode: str | None, stalled: bool,
+                 stall_timeout: float) -> tuple[str, str, Transition | None] | None:
+        """Call every flight tick after ``link``: None (carry on), ``("restart", reason, tr)``
+        (our own stream had a gap or stalled: -> HANDSHAKE, re-enter OFFBOARD) or ``("left",
+        reason, None)`` (a pilot or a failsafe took over: stop, do not fight it)."""
+        if mono - self._last_tick > self.OWN_GAP_S:
+            self._own_gap_at = mono
+        self._last_tick = mono
+        if vehicle_mode != "OFFBOARD" and mono - self._own_gap_at < self.OWN_GAP_MEMORY_S:
+            reason = f"vehicle in {vehicle_mode} after a gap in our own setpoint stream: re-entering OFFBOARD"
+            return "restart", reason, self.to(now, Mode.HANDSHAKE, reason)
+        if vehicle_mode != "OFFBOARD":
+            self._not_offboard_since = self._not_offboard_since or now
+            if now - self._not_offboard_since > max(2.0, 2 * self.link_loss_s / 3):
+                return "left", (f"vehicle left OFFBOARD (now {vehicle_mode}) without a link loss: "
+                                f"a pilot or a failsafe took over; the daemon does not fight it"), None
+        else:
+            self._not_offboard_since = None
+        if stalled:
+            reason = f"setpoint stream stalled > {stall_timeout:g} s (control loop blocked): re-entering OFFBOARD"
+            return "restart", reason, self.to(now, Mode.HANDSHAKE, reason)
         return None
 
     def bearings(self, now: float, n_valid: int, needed: bool = True) -> Transition | None:

@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offboard.daemon import Daemon, Outcome, summary_line, to_mavlink
+from offboard.core.setpoint import Setpoint, SetpointError
+from offboard.daemon import Daemon, Outcome, summary_line
+from offboard.mavlink.setpoints import type_mask
 from offboard.reference import ENU_TO_NED, LeaderTracker, Reference
-from offboard.safety import Setpoint
 
 
 def test_sinusoid_reference_integrates_in_closed_form():
@@ -53,14 +54,19 @@ def test_leader_tracker_corrects_drift():
     assert np.linalg.norm(p - tr.p_ref(40.0)) < 0.4
 
 
-def test_to_mavlink_masks():
-    assert to_mavlink(Setpoint.vel([1, 2, 3])).type_mask == 3527
-    assert to_mavlink(Setpoint.acc([1, 2, 3])).type_mask == 3135
-    assert to_mavlink(Setpoint.pos([1, 2, 3])).type_mask == 3576
-    from offboard.mavlink.setpoints import SetpointError
+def test_one_setpoint_type_from_the_envelope_to_the_mask():
+    """The envelope's setpoint is the one the link encodes: no converter between them."""
+    from offboard.safety import Setpoint as SafetySetpoint
 
-    with pytest.raises(SetpointError):
-        to_mavlink(Setpoint.vel([math.nan, 0, 0]))
+    assert SafetySetpoint is Setpoint
+    assert type_mask(Setpoint.vel([1, 2, 3])) == 3527
+    assert type_mask(Setpoint.acc([1, 2, 3])) == 3135
+    assert type_mask(Setpoint.pos([1, 2, 3])) == 3576
+    assert type_mask(Setpoint.pos_vel([1, 2, 3], [0, 0, 0])) == 3520
+    with pytest.raises(SetpointError, match="non-finite"):
+        Setpoint.vel([math.nan, 0, 0]).check()
+    with pytest.raises(SetpointError, match="position missing"):
+        Setpoint("position_velocity", velocity=np.zeros(3)).check()
 
 
 def test_summary_convergence_time():

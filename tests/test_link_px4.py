@@ -119,7 +119,7 @@ async def _pair(port_plan, respond):
 
     peer.add_listener(on)
     peer.send(peer.mav.heartbeat_encode(2, 12, 29, 50593792, 3))
-    v = px4.PX4Vehicle(client, 1)
+    v = px4.MavlinkVehicle(client, 1)
     await v.wait_heartbeat(2.0)
     return v, client, peer, seen
 
@@ -170,7 +170,7 @@ async def test_a_broken_listener_is_counted_and_the_link_keeps_working(port_plan
 
 
 async def test_two_vehicles_sharing_one_udpin_port(port_plan):
-    """PX4 SITL instances > 9 all send to 14549: one link, two PX4Vehicles, replies routed by sysid."""
+    """PX4 SITL instances > 9 all send to 14549: one link, two MavlinkVehicle objects, replies routed by sysid."""
     client = await MavlinkLink.open(f"udpin://127.0.0.1:{port_plan.client_offboard(0)}")
     peers = [await MavlinkLink.open(
         f"udpout://127.0.0.1:{port_plan.client_offboard(0)}?bind={port_plan.vehicle_offboard(i)}",
@@ -183,14 +183,14 @@ async def test_two_vehicles_sharing_one_udpin_port(port_plan):
                            if m.get_type() == "COMMAND_LONG" else None)
         for p in peers:
             p.send(p.mav.heartbeat_encode(2, 12, 29, 50593792, 3))
-        v1, v2 = px4.PX4Vehicle(client, 1), px4.PX4Vehicle(client, 2)
+        v1, v2 = px4.MavlinkVehicle(client, 1), px4.MavlinkVehicle(client, 2)
         await v1.wait_heartbeat(2.0)
         peers[0].send(peers[0].mav.heartbeat_encode(2, 12, 29, 50593792, 3))  # sysid 1 spoke last
         await v2.wait_heartbeat(2.0)
         assert await v2.command_long(400, 1, timeout=0.5) == 0  # reaches sysid 2, not the last sender
         assert await v1.command_long(400, 1, timeout=0.5) == 0
         assert got == {1: [1], 2: [2]}
-        v3 = px4.PX4Vehicle(client, 3)
+        v3 = px4.MavlinkVehicle(client, 3)
         with pytest.raises(px4.SysidMismatch, match=r"expected autopilot sysid 3, got HEARTBEAT from sysid 1, 2"):
             await v3.wait_heartbeat(0.3)
     finally:

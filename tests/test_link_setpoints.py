@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from offboard.mavlink import setpoints as sps  # noqa: E402
 from offboard.mavlink.link import MavlinkLink  # noqa: E402
-from offboard.mavlink.px4 import PX4Vehicle  # noqa: E402
+from offboard.mavlink.px4 import MavlinkVehicle  # noqa: E402
 
 CASES = [  # (setpoint, type_mask from the PX4 facts, checked fields)
     (sps.velocity((1.0, -2.0, -0.5), yaw=0.3), 2503, dict(vx=1.0, vy=-2.0, vz=-0.5, yaw=0.3)),
@@ -35,7 +35,7 @@ async def pair(port_plan):
         f"udpout://127.0.0.1:{port_plan.client_offboard(0)}?bind={port_plan.vehicle_offboard(0)}",
         source_system=1, source_component=1)
     peer.send(peer.mav.heartbeat_encode(2, 12, 29, 0, 3))  # so the udpin side learns where to send
-    vehicle = PX4Vehicle(client, target_system=1)
+    vehicle = MavlinkVehicle(client, target_system=1)
     await vehicle.wait_heartbeat(2.0)
     yield vehicle, peer
     await client.close()
@@ -51,7 +51,7 @@ async def test_masks_and_frames_on_the_wire(pair):
         m = await asyncio.wait_for(q.get(), 1.0)
         # decode again with an independent parser from the raw bytes
         again = mavlink2.MAVLink(None, 255, 0).parse_buffer(bytes(m.get_msgbuf()))[0]
-        assert again.type_mask == mask == sp.type_mask
+        assert again.type_mask == mask == sps.type_mask(sp)
         want_frame = 8 if sp.frame == "body_ned" else 1
         assert again.coordinate_frame == want_frame
         assert (again.target_system, again.target_component) == (1, 1)

@@ -12,7 +12,7 @@ from offboard.formation_file import load_formation
 from offboard.mavlink import setpoints as sps
 from offboard.mavlink.handshake import HandshakeError, enter_offboard
 from offboard.mavlink.link import MavlinkLink
-from offboard.mavlink.px4 import ParamError, PX4Vehicle, SysidMismatch
+from offboard.mavlink.px4 import ParamError, MavlinkVehicle, SysidMismatch
 
 SPEED = 2.0  # sim seconds per wall second: PX4's timers run in sim time
 
@@ -28,7 +28,7 @@ async def sim(port_plan):
 
 async def vehicle_for(port_plan, k: int, target_system: int | None = None):
     link = await MavlinkLink.open(f"udpin://127.0.0.1:{port_plan.client_offboard(k)}")
-    return PX4Vehicle(link, target_system if target_system is not None else k + 1)
+    return MavlinkVehicle(link, target_system if target_system is not None else k + 1)
 
 
 async def test_wait_heartbeat_checks_the_sysid(sim, port_plan):

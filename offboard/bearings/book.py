@@ -2,7 +2,8 @@
 
 One ``BearingBook`` per observer: ``ingest`` validates, rotates body-frame bearings into NED with
 the attitude at the measurement's own timestamp, and keeps the latest bearing per neighbour;
-``snapshot`` gives fixed-order arrays (neighbour order) with a validity mask. Every rejected
+``snapshot`` gives fixed-order arrays in the order of ``neighbour_ids`` as given (the daemon
+gives the controller's edge order, so the arrays go to the law as they are) with a validity mask. Every rejected
 measurement is counted under one reason code (``DROP_REASONS``; see docs/bearings.md).
 """
 
@@ -13,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import attitude as att
-from .attitude import AttitudeHistory
-from .measurement import PROBLEM_CODES, BearingMeasurement
+from ..core import rotation as att
+from ..core.measurement import PROBLEM_CODES, BearingMeasurement
+from ..core.rotation import AttitudeHistory
 
 DROP_REASONS = PROBLEM_CODES + ("wrong_observer", "unknown_neighbour", "future", "stale",
                                 "no_attitude", "predicted", "out_of_order")
@@ -30,7 +31,7 @@ class IngestReport:
 
 @dataclass(frozen=True)
 class BearingSnapshot:
-    """Arrays in the book's neighbour order: ``ids`` (k,), ``g`` (k, 3) NED unit bearings
+    """Arrays in the book's neighbour order (``neighbour_ids`` as given): ``ids`` (k,), ``g`` (k, 3) NED unit bearings
     (zeros where never received; the last accepted bearing where stale; always finite),
     ``valid`` (k,) bool (received and not older than max_age), ``age`` (k,) s (inf if never),
     ``predicted`` (k,) bool, ``sigma`` (k,) rad per tangent axis."""

@@ -1,6 +1,7 @@
 """The daemon's MAVLink link to the autopilot (docs/mavlink.md).
 
-url (parse_url) -> link (MavlinkLink) -> px4 (PX4Vehicle, VehicleState) -> setpoints (builders,
-SetpointSender) -> handshake (enter_offboard); mavsdk_backend is the MAVSDK alternative (import it
-explicitly: it loads MAVSDK's native library).
+url (parse_url) -> link (MavlinkLink) -> px4 (MavlinkVehicle, VehicleState) -> setpoints (PX4
+masks, encoding, SetpointSender for ``core.setpoint.Setpoint``) -> handshake (enter_offboard);
+vehicle (the ``Vehicle`` interface, ``open_vehicle``); mavsdk_backend is the MAVSDK
+implementation (imported only when asked for: it loads MAVSDK's native library).
 """

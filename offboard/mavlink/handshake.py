@@ -19,7 +19,7 @@ import math
 import time
 from collections.abc import Callable
 
-from .px4 import PX4Vehicle, SysidMismatch
+from .px4 import MavlinkVehicle, SysidMismatch
 from .setpoints import Setpoint, SetpointError, send_setpoint, velocity
 
 _log = logging.getLogger(__name__)
@@ -29,7 +29,7 @@ class HandshakeError(RuntimeError):
     """OFFBOARD could not be entered after all retries; the message names the last refusal."""
 
 
-async def _stream(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint | None], rate_hz: float,
+async def _stream(vehicle: MavlinkVehicle, setpoint_fn: Callable[[], Setpoint | None], rate_hz: float,
                   counts: dict, log: logging.Logger) -> None:
     period = 1.0 / rate_hz
     nxt = time.monotonic()
@@ -46,7 +46,7 @@ async def _stream(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint | None
         await asyncio.sleep(max(nxt - time.monotonic(), 0.0))
 
 
-async def enter_offboard(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint | None], *,
+async def enter_offboard(vehicle: MavlinkVehicle, setpoint_fn: Callable[[], Setpoint | None], *,
                          climb_to: float | None = None, proof_of_life_s: float = 1.2, rate_hz: float = 20,
                          retries: int = 5, backoff: float = 1.0, log: logging.Logger = _log,
                          heartbeat_timeout: float = 5.0, climb_speed: float = 1.0,
@@ -117,7 +117,7 @@ async def enter_offboard(vehicle: PX4Vehicle, setpoint_fn: Callable[[], Setpoint
             pass
 
 
-async def _leave_defined(vehicle: PX4Vehicle, log: logging.Logger) -> None:
+async def _leave_defined(vehicle: MavlinkVehicle, log: logging.Logger) -> None:
     """After a failed handshake: a disarmed vehicle parked in OFFBOARD goes back to HOLD; an
     armed one is left to PX4's offboard-loss failsafe (the stream stops now)."""
     s = vehicle.state
@@ -130,7 +130,7 @@ async def _leave_defined(vehicle: PX4Vehicle, log: logging.Logger) -> None:
                   "offboard-loss failsafe (COM_OBL_RC_ACT) takes over", vehicle.target_system, s.mode)
 
 
-async def _climb(vehicle: PX4Vehicle, current: dict, climb_to: float, speed: float, tol: float,
+async def _climb(vehicle: MavlinkVehicle, current: dict, climb_to: float, speed: float, tol: float,
                  timeout: float, log: logging.Logger) -> bool:
     """Stream a vertical climb (vz = -speed, slowing near the target) until within ``tol``."""
     sysid = vehicle.target_system

@@ -15,13 +15,17 @@ import time
 
 import numpy as np
 
-from .setpoints import SetpointError, SetpointSender, _vec3
+from .setpoints import SetpointError, SetpointSender, vec3
 
 log = logging.getLogger(__name__)
 
 
 class MavsdkBackendError(RuntimeError):
     pass
+
+
+class AutopilotNotFound(TimeoutError):
+    """MAVSDK found no autopilot (or not ours) within the timeout: retried like a missing HEARTBEAT."""
 
 
 class MavsdkBackend:
@@ -67,7 +71,7 @@ class MavsdkBackend:
     async def _vel(self, v, yaw: float | None):
         from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
 
-        n, e, d = _vec3("velocity", v)
+        n, e, d = (float(x) for x in vec3("velocity", v))
         if yaw is not None:
             if not math.isfinite(yaw):
                 raise SetpointError(f"setpoint yaw: non-finite value {yaw}")
@@ -151,41 +155,80 @@ class MavsdkBackend:
 
 
 # ----------------------------------------------------------------------------------------------
-# The daemon's seam: what offboard/daemon.py needs from PX4Vehicle + SetpointSender, over MAVSDK.
+# The Vehicle interface (offboard/mavlink/vehicle.py) over MAVSDK.
 
 _MODE_NAMES = {"RETURN_TO_LAUNCH": "RTL", "FOLLOW_ME": "FOLLOW", "READY": "HOLD"}
 
 
 def mavsdk_mode_name(flight_mode) -> str:
-    """MAVSDK FlightMode -> the PX4 mode name used by PX4Vehicle ("OFFBOARD", "HOLD", ...)."""
+    """MAVSDK FlightMode -> the PX4 mode name used by MavlinkVehicle ("OFFBOARD", "HOLD", ...)."""
     name = getattr(flight_mode, "name", str(flight_mode))
     return _MODE_NAMES.get(name, name)
 
 
 class MavsdkVehicle:
-    """A PX4Vehicle look-alike for the daemon, driven by MAVSDK: ``state`` (a px4.VehicleState
-    fed by MAVSDK telemetry: mode, armed, position/velocity NED, attitude history; the time of
-    the last flight-mode update stands in for the HEARTBEAT time, MAVSDK reports one per
-    HEARTBEAT), ``wait_heartbeat``, ``enter_offboard`` (MAVSDK's own start, confirmed from its
-    flight-mode telemetry), ``set_mode("HOLD")``, ``land``, ``sender(stall_timeout)``."""
+    """The ``Vehicle`` interface (offboard/mavlink/vehicle.py) over MAVSDK: ``state`` (a
+    px4.VehicleState fed by MAVSDK telemetry: mode, armed, position/velocity NED, the attitude
+    history; the time of the last flight-mode update stands in for the HEARTBEAT time, MAVSDK
+    reports one per HEARTBEAT), ``connect`` (MAVSDK's connection and first autopilot, then a
+    fresh flight mode), ``run`` (the telemetry subscriptions), ``status_texts``,
+    ``enter_offboard`` (MAVSDK's own start, confirmed from its flight-mode telemetry),
+    ``set_mode("HOLD")``, ``land``, ``sender(stall_timeout)``. Velocity setpoints only."""
 
-    def __init__(self, backend: MavsdkBackend, log: logging.Logger | None = None) -> None:
+    backend = "mavsdk"
+    supports_position_setpoints = False  # MAVSDK streams velocity setpoints only
+    streams_hold_on_stop = False  # its set_mode("HOLD") sends zero velocity, which MAVSDK resends
+
+    def __init__(self, backend: MavsdkBackend | None, log: logging.Logger | None = None, *,
+                 url: str = "", target_system: int | None = None) -> None:
+        from ..core.rotation import AttitudeHistory
         from .px4 import VehicleState
 
         self.backend = backend
-        self.target_system = backend.target_system
-        self.state = VehicleState(backend.target_system)
+        self.url = url
+        self.target_system = backend.target_system if backend is not None else int(target_system)
+        self.state = VehicleState(self.target_system,
+                                  attitude_history=AttitudeHistory(maxlen=512, tolerance_s=0.25))
         self.last_error = ""
         self.log = log or globals()["log"]
+        self._connected = asyncio.Event()
+        self._texts: asyncio.Queue = asyncio.Queue(maxsize=100)
+        if backend is not None:
+            self._connected.set()
 
     @classmethod
-    async def connect(cls, url: str, target_system: int, timeout: float = 10.0,
-                      log: logging.Logger | None = None) -> MavsdkVehicle:
-        return cls(await MavsdkBackend.connect(url, target_system, timeout), log)
+    async def open(cls, url: str, target_system: int, log: logging.Logger | None = None) -> MavsdkVehicle:
+        """Nothing is opened yet: ``connect`` finds the autopilot (MAVSDK loads on first use)."""
+        return cls(None, log, url=url, target_system=target_system)
+
+    @property
+    def description(self) -> str:
+        return f"MAVSDK: waiting for autopilot sysid {self.target_system} on {self.url}"
+
+    async def connect(self, timeout: float = 5.0):
+        """MAVSDK's connection and the first autopilot (sysid checked), then a fresh flight-mode
+        update; TimeoutError (AutopilotNotFound) if either does not come within ``timeout``."""
+        if self.backend is None:
+            try:
+                self.backend = await MavsdkBackend.connect(self.url, self.target_system, timeout)
+            except MavsdkBackendError as e:
+                raise AutopilotNotFound(str(e)) from e
+            self._connected.set()
+        return await self.wait_heartbeat(timeout)
+
+    @property
+    def attitude(self):
+        return self.state.attitude_history
+
+    async def status_texts(self):
+        """``async for text in vehicle.status_texts()``: the autopilot's STATUSTEXT."""
+        while True:
+            yield await self._texts.get()
 
     # ---------------------------------------------------------------- telemetry
-    async def telemetry_task(self) -> None:
+    async def run(self) -> None:
         """Runs until cancelled: MAVSDK subscriptions -> ``state`` (one child task each)."""
+        await self._connected.wait()
         t = self.backend.telemetry
         st = self.state
 
@@ -217,7 +260,9 @@ class MavsdkVehicle:
         async def texts():
             async for s in t.subscribe_status_text():
                 st.statustext.append((time.time(), getattr(s.type, "name", s.type), s.text))
-                self.log.info("vehicle sysid %s: autopilot says: %s", self.target_system, s.text)
+                if self._texts.full():
+                    self._texts.get_nowait()
+                self._texts.put_nowait(s.text)
 
         async with asyncio.TaskGroup() as tg:
             for fn in (modes, armed, posvel, attitude, texts):
@@ -341,8 +386,14 @@ class MavsdkVehicle:
     def sender(self, stall_timeout: float) -> MavsdkSender:
         return MavsdkSender(self, stall_timeout)
 
+    def send_setpoint(self, sp) -> None:
+        raise SetpointError("MAVSDK backend: no raw setpoint stream (use sender())")
+
     async def close(self) -> None:
-        await self.backend.close()
+        if self.backend is not None:
+            await self.backend.close()
+
+    aclose = close
 
 
 class MavsdkSender(SetpointSender):

@@ -1,7 +1,9 @@
 """PX4 client on top of a MavlinkLink: mode table, vehicle state from telemetry, commands, params.
+``MavlinkVehicle`` is the pymavlink implementation of ``offboard.mavlink.vehicle.Vehicle``.
 
 Everything the vehicle says is taken in by one synchronous listener on the link (no task to
-own); the coroutines below wait on futures that listener resolves. Modes are confirmed from
+own): it keeps ``VehicleState`` current, including the one attitude history the daemon rotates
+body-frame bearings with; the coroutines below wait on futures that listener resolves. Modes are confirmed from
 HEARTBEAT, never from a COMMAND_ACK alone (PX4 ACKs an OFFBOARD request it does not take).
 """
 
@@ -23,7 +25,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from .link import MavlinkLink, rx_time, send_heartbeats  # noqa: E402
-from ..bearings.attitude import AttitudeHistory, from_euler  # noqa: E402  (one attitude history for the package)
+from ..core.rotation import AttitudeHistory, from_euler  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +104,6 @@ def decode_param(value: float, param_type: int) -> float | int:
     return struct.unpack(fmt, raw[: struct.calcsize(fmt)])[0]
 
 
-# ----- attitude history -----
 @dataclass
 class VehicleState:
     """What the vehicle last told us. Times are UNIX receive times (``time.time()``)."""
@@ -121,7 +122,7 @@ class VehicleState:
     position_time: float = float("nan")
     attitude: np.ndarray = field(default_factory=lambda: np.array([np.nan] * 4))  # w, x, y, z
     attitude_time: float = float("nan")
-    attitude_history: AttitudeHistory = field(default_factory=lambda: AttitudeHistory(maxlen=512, tolerance_s=0.25))
+    attitude_history: AttitudeHistory = field(default_factory=lambda: AttitudeHistory(maxlen=512, tolerance_s=0.1))
     global_position: tuple | None = None  # (lat deg, lon deg, alt m AMSL, relative alt m)
     global_velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # NED m/s
     global_time: float = float("nan")
@@ -201,8 +202,16 @@ class ParamError(RuntimeError):
 _AUTOPILOT_TYPES_IGNORED = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
 
 
-class PX4Vehicle:
-    """One PX4 vehicle (``target_system``) reached over ``link``."""
+class MavlinkVehicle:
+    """One PX4 vehicle (``target_system``) reached over ``link`` with pymavlink.
+
+    The ``Vehicle`` interface (offboard/mavlink/vehicle.py): ``open``/``connect``/``aclose``,
+    ``run`` (our HEARTBEAT), ``status_texts``, ``enter_offboard``, ``set_mode``/``land``,
+    ``sender``, ``send_setpoint``; every setpoint kind is supported."""
+
+    backend = "pymavlink"
+    supports_position_setpoints = True  # PX4's position loop: leaders hold p_ref with pos_vel
+    streams_hold_on_stop = True  # the stop action streams a hold until HOLD/LAND is confirmed
 
     def __init__(self, link: MavlinkLink, target_system: int, target_component: int = 1) -> None:
         self.link = link
@@ -216,11 +225,65 @@ class PX4Vehicle:
         self.last_heartbeat = None  # the autopilot's last HEARTBEAT message
         self.other_autopilots: set[int] = set()  # autopilot sysids heard on this link that are not ours
         self._t0 = time.monotonic()
+        self._owns_link = False
+        self.url = str(link.endpoint)
         link.add_listener(self._on_message)
 
+    @classmethod
+    async def open(cls, url: str, target_system: int, source_system: int = 1,
+                   source_component: int = 191) -> MavlinkVehicle:
+        """Open a link of its own (OSError if the port is taken); ``aclose`` closes it."""
+        v = cls(await MavlinkLink.open(url, source_system, source_component), target_system)
+        v._owns_link, v.url = True, str(url)
+        return v
+
+    @property
+    def description(self) -> str:
+        return f"waiting for HEARTBEAT of sysid {self.target_system} on {self.url}"
+
+    async def connect(self, timeout: float = 5.0):
+        """The autopilot's HEARTBEAT (TimeoutError if none within ``timeout``)."""
+        return await self.wait_heartbeat(timeout)
+
     def close(self) -> None:
-        """Stop tracking this vehicle (the link stays open: its owner closes it)."""
+        """Stop tracking this vehicle (a link given to the constructor stays open)."""
         self.link.remove_listener(self._on_message)
+
+    async def aclose(self) -> None:
+        self.close()
+        if self._owns_link:
+            await self.link.close()
+
+    @property
+    def attitude(self) -> AttitudeHistory:
+        return self.state.attitude_history
+
+    def run(self):
+        """Background work to run in the owner's TaskGroup: our HEARTBEAT at 1 Hz."""
+        return send_heartbeats(self.link, 1.0)
+
+    async def status_texts(self):
+        """``async for text in vehicle.status_texts()``: the autopilot's STATUSTEXT, until closed."""
+        async for msg in self.link.messages(["STATUSTEXT"]):
+            if msg.get_srcSystem() == self.target_system:
+                yield msg.text
+
+    async def enter_offboard(self, setpoint_fn, **kw) -> dict:
+        """OFFBOARD, armed, climbed (handshake.enter_offboard)."""
+        from .handshake import enter_offboard
+
+        return await enter_offboard(self, setpoint_fn, **kw)
+
+    def sender(self, stall_timeout: float):
+        from .setpoints import SetpointSender
+
+        return SetpointSender(self, stall_timeout=stall_timeout)
+
+    def send_setpoint(self, sp) -> None:
+        """Encode and send one setpoint now (SetpointError if it must not be sent)."""
+        from .setpoints import send_setpoint
+
+        send_setpoint(self, sp)
 
     def time_boot_ms(self) -> int:
         return int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF

@@ -1,6 +1,7 @@
-"""SET_POSITION_TARGET_LOCAL_NED setpoints with PX4's type masks, and the fresh-only sender.
+"""SET_POSITION_TARGET_LOCAL_NED for ``offboard.core.setpoint.Setpoint`` with PX4's type masks,
+and the fresh-only sender.
 
-A setpoint is checked finite when built and again when encoded: a NaN never reaches the wire.
+A setpoint is checked finite by the builders here and again when encoded: a NaN never reaches the wire.
 ``SetpointSender`` sends each fresh setpoint once and never repeats an old one; when the
 controller stops producing (``stall_timeout``) it latches ``stalled`` and sends nothing more, so
 PX4's own offboard-loss failsafe (COM_OF_LOSS_T, COM_OBL_RC_ACT) decides what the vehicle does.
@@ -10,14 +11,14 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import os
 import time
-from dataclasses import dataclass
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from ..core.setpoint import Setpoint, SetpointError, vec3  # noqa: E402,F401  (the one Setpoint type)
 
 log = logging.getLogger(__name__)
 
@@ -44,102 +45,58 @@ MASKS = {  # (kind, yaw usage) -> type_mask; the PX4 facts table plus the positi
 FRAMES = {"local_ned": mavlink2.MAV_FRAME_LOCAL_NED, "body_ned": mavlink2.MAV_FRAME_BODY_NED}
 
 
-class SetpointError(ValueError):
-    """A setpoint that must not be sent (non-finite value, bad frame or combination)."""
+def type_mask(sp: Setpoint) -> int:
+    """PX4's type_mask for ``sp``; SetpointError for a combination PX4 has no mask for."""
+    mask = MASKS.get((sp.kind, sp.yaw_usage))
+    if mask is None:
+        raise SetpointError(f"setpoint: no PX4 mask for {sp.kind} with {sp.yaw_usage}")
+    return mask
 
 
-def _vec3(name: str, v) -> tuple[float, float, float]:
-    try:
-        x = tuple(float(c) for c in v)
-    except TypeError:
-        raise SetpointError(f"setpoint {name}: expected 3 numbers, got {v!r}") from None
-    if len(x) != 3:
-        raise SetpointError(f"setpoint {name}: expected 3 components, got {len(x)}")
-    if not all(math.isfinite(c) for c in x):
-        raise SetpointError(f"setpoint {name}: non-finite value {x}")
-    return x
+def checked(sp: Setpoint) -> Setpoint:
+    """``sp`` if it may be sent (finite, known frame, a PX4 mask exists); SetpointError otherwise."""
+    sp.check()
+    type_mask(sp)
+    return sp
 
 
-def _scalar(name: str, v) -> float | None:
-    if v is None:
-        return None
-    x = float(v)
-    if not math.isfinite(x):
-        raise SetpointError(f"setpoint {name}: non-finite value {x}")
-    return x
-
-
-@dataclass(frozen=True)
-class Setpoint:
-    """One SET_POSITION_TARGET_LOCAL_NED. Vectors in NED (m, m/s, m/s^2), yaw rad, yaw_rate rad/s.
-    Build with ``velocity``/``acceleration``/``position``/``position_velocity``."""
-
-    kind: str  # "velocity" | "acceleration" | "position" | "position_velocity"
-    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    acceleration: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    yaw: float | None = None
-    yaw_rate: float | None = None
-    frame: str = "local_ned"
-
-    def __post_init__(self) -> None:
-        self.check()
-
-    def check(self) -> None:
-        """Raise SetpointError unless every value is finite and the combination exists."""
-        for name in ("position", "velocity", "acceleration"):
-            _vec3(name, getattr(self, name))
-        _scalar("yaw", self.yaw)
-        _scalar("yaw_rate", self.yaw_rate)
-        if self.yaw is not None and self.yaw_rate is not None:
-            raise SetpointError("setpoint: give yaw or yaw_rate, not both")
-        if (self.kind, self.yaw_usage) not in MASKS:
-            raise SetpointError(f"setpoint: no PX4 mask for {self.kind} with {self.yaw_usage}")
-        if self.frame not in FRAMES:
-            raise SetpointError(f"setpoint frame {self.frame!r}: PX4 takes only {', '.join(FRAMES)}")
-
-    @property
-    def yaw_usage(self) -> str | None:
-        return "yaw" if self.yaw is not None else "yaw_rate" if self.yaw_rate is not None else None
-
-    @property
-    def type_mask(self) -> int:
-        return MASKS[(self.kind, self.yaw_usage)]
-
-    def encode(self, mav: mavlink2.MAVLink, target_system: int, target_component: int = 1,
-               time_boot_ms: int = 0) -> mavlink2.MAVLink_set_position_target_local_ned_message:
-        self.check()  # again: a frozen dataclass can still be built around __post_init__
-        return mav.set_position_target_local_ned_encode(
-            time_boot_ms & 0xFFFFFFFF, target_system, target_component, FRAMES[self.frame], self.type_mask,
-            *self.position, *self.velocity, *self.acceleration, self.yaw or 0.0, self.yaw_rate or 0.0)
+def encode(sp: Setpoint, mav: mavlink2.MAVLink, target_system: int, target_component: int = 1,
+           time_boot_ms: int = 0) -> mavlink2.MAVLink_set_position_target_local_ned_message:
+    """SET_POSITION_TARGET_LOCAL_NED for ``sp`` (checked here again: nothing non-finite is encoded)."""
+    checked(sp)
+    zero = (0.0, 0.0, 0.0)
+    vecs = [zero if x is None else tuple(float(c) for c in x) for x in (sp.position, sp.velocity, sp.acceleration)]
+    return mav.set_position_target_local_ned_encode(
+        time_boot_ms & 0xFFFFFFFF, target_system, target_component, FRAMES[sp.frame], type_mask(sp),
+        *vecs[0], *vecs[1], *vecs[2], sp.yaw or 0.0, sp.yaw_rate or 0.0)
 
 
 def velocity(v, yaw: float | None = None, yaw_rate: float | None = None, frame: str = "local_ned") -> Setpoint:
     """Velocity setpoint (m/s): mask 2503 with yaw, 1479 with yaw rate, 3527 with neither."""
-    return Setpoint("velocity", velocity=_vec3("velocity", v), yaw=yaw, yaw_rate=yaw_rate, frame=frame)
+    return checked(Setpoint("velocity", velocity=vec3("velocity", v), yaw=yaw, yaw_rate=yaw_rate, frame=frame))
 
 
 def acceleration(a, yaw: float | None = None, yaw_rate: float | None = None,
                  frame: str = "local_ned") -> Setpoint:
     """Acceleration setpoint (m/s^2): mask 2111 with yaw, 1087 with yaw rate, 3135 with neither."""
-    return Setpoint("acceleration", acceleration=_vec3("acceleration", a), yaw=yaw, yaw_rate=yaw_rate,
-                    frame=frame)
+    return checked(Setpoint("acceleration", acceleration=vec3("acceleration", a), yaw=yaw, yaw_rate=yaw_rate,
+                             frame=frame))
 
 
 def position(p, yaw: float | None = None) -> Setpoint:
     """Position setpoint (m, LOCAL_NED): mask 2552 with yaw, 3576 without."""
-    return Setpoint("position", position=_vec3("position", p), yaw=yaw)
+    return checked(Setpoint("position", position=vec3("position", p), yaw=yaw))
 
 
 def position_velocity(p, v, yaw: float | None = None) -> Setpoint:
     """Position with velocity feed-forward: mask 2496 with yaw, 3520 without."""
-    return Setpoint("position_velocity", position=_vec3("position", p), velocity=_vec3("velocity", v), yaw=yaw)
+    return checked(Setpoint("position_velocity", position=vec3("position", p), velocity=vec3("velocity", v), yaw=yaw))
 
 
 def send_setpoint(vehicle, sp: Setpoint) -> None:
-    """Encode ``sp`` for ``vehicle`` (a PX4Vehicle) and send it once."""
-    vehicle.send(sp.encode(vehicle.link.mav, vehicle.target_system, vehicle.target_component,
-                           vehicle.time_boot_ms()))
+    """Encode ``sp`` for ``vehicle`` (a MavlinkVehicle) and send it once."""
+    vehicle.send(encode(sp, vehicle.link.mav, vehicle.target_system, vehicle.target_component,
+                        vehicle.time_boot_ms()))
 
 
 class SetpointSender:
@@ -175,7 +132,7 @@ class SetpointSender:
             self.counts["stale"] += 1
             return False
         try:
-            sp.check()
+            checked(sp)
             self._deliver(sp)
         except SetpointError:
             self.counts["invalid"] += 1

@@ -1,0 +1,170 @@
+"""The flight loop: fixed-rate ticks from OFFBOARD entry until a stop, a link loss or an OFFBOARD
+exit (the supervisor decides which), each tick bearings -> law -> role policy -> envelope ->
+sender -> flight record."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..core.setpoint import SetpointError
+from ..reference import LeaderTracker
+from ..safety import Mode
+from . import policy
+from .record import EXIT_LEFT_OFFBOARD
+
+
+@dataclass
+class LoopState:
+    """The flight loop's own state (kept across re-entries of OFFBOARD)."""
+
+    ticks: int = 0
+    overruns: int = 0
+    max_tick_s: float = 0.0
+    last_tick: float | None = None  # loop.time() of the last tick (dt)
+    tracker: LeaderTracker | None = None  # leaders: p_ref(t) from the shared start
+    policy: policy.State = policy.State()
+
+
+async def fly(d) -> str:
+    """Run the loop of daemon ``d`` with its sender's watchdog as a sibling task; returns
+    "link_lost", "restart" (re-enter OFFBOARD), "stop" or "left_offboard"."""
+    async with asyncio.TaskGroup() as tg:
+        watch = tg.create_task(d.sender.watch(), name=f"watch-{d.id}")
+        try:
+            return await _loop(d, watch)
+        finally:
+            watch.cancel()
+
+
+async def _loop(d, watch: asyncio.Task) -> str:
+    """Drift-free: tick k at t0 + k * period on loop.time(); a tick more than a period late is
+    skipped (counted in overruns), never bursted."""
+    loop = asyncio.get_running_loop()
+    ls = d.loop_state
+    t0 = loop.time()
+    k = 0
+    ls.last_tick = None
+    d.ctrl.reset(None)
+    _enter_flying_state(d)
+    d.sup.begin_flight(time.monotonic())
+    while True:
+        k += 1
+        target = t0 + k * d.period
+        delay = target - loop.time()
+        if delay < -d.period:
+            skipped = int(-delay / d.period)
+            k += skipped
+            ls.overruns += skipped
+            target = t0 + k * d.period
+            delay = target - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        if d.stop.is_set():
+            return "stop"
+        now = time.time()
+        tm = d.mission_time(now)
+        if d.duration is not None and tm is not None and tm >= d.duration:
+            d.log.info("vehicle %s: --duration %.1f s reached", d.id, d.duration)
+            d.stop.set()
+            return "stop"
+        st = d.vehicle.state
+        d.note(d.sup.link(now, st.link_age(now)))
+        if d.sup.mode == Mode.LINK_LOST:
+            d.row(now, tm)
+            return "link_lost"
+        verdict = d.sup.offboard(now, time.monotonic(), st.mode, watch.done() and watch.result(),
+                                 d.sender.stall_timeout)
+        if verdict is not None:
+            action, reason, tr = verdict
+            d.note(tr)
+            if action == "left":
+                d.outcome.exit_code, d.outcome.reason = EXIT_LEFT_OFFBOARD, reason
+                d.log.error("vehicle %s: %s", d.id, reason)
+                d.stop.set()
+                return "left_offboard"
+            return "restart"
+        t_tick = time.perf_counter()
+        tick(d, loop.time(), now, tm)
+        ls.max_tick_s = max(ls.max_tick_s, time.perf_counter() - t_tick)
+
+
+def _enter_flying_state(d) -> None:
+    tm = d.mission_time(time.time())
+    if tm is None or tm < 0:
+        d.transition(Mode.WAIT_START, "in the air; holding until the mission start"
+                     + ("" if d.start_at is None else f" at {d.start_at:.3f}"))
+    else:
+        d.transition(Mode.FLYING, "flying the formation")
+
+
+def _finite(x) -> bool:
+    return bool(np.all(np.isfinite(x)))
+
+
+def tick(d, mono: float, now: float, tm: float | None) -> None:
+    cfg, ls = d.cfg, d.loop_state
+    dt = d.period if ls.last_tick is None else min(max(mono - ls.last_tick, 0.5 * d.period), 4 * d.period)
+    ls.last_tick = mono
+    ls.ticks += 1
+    p, v = d.position()
+    snap = d.book.snapshot(now)  # edge order: the controller's
+    t_ref = -1.0 if tm is None else tm
+    v0, v0_dot = cfg.reference.v0(t_ref), cfg.reference.v0_dot(t_ref)
+    if d.sup.mode == Mode.WAIT_START and tm is not None and tm >= 0:
+        d.transition(Mode.FLYING, "mission start")
+        d.ctrl.reset(v[None, :] if _finite(v) else None)
+        ls.policy = policy.State()
+    if not cfg.is_leader:
+        before = d.sup.mode
+        d.note(d.sup.bearings(now, snap.n_valid))
+        if before == Mode.HOLD_BEARINGS and d.sup.mode == Mode.FLYING:
+            d.ctrl.reset(v[None, :] if _finite(v) else None)
+            ls.policy = policy.State()
+        if before != Mode.HOLD_BEARINGS and d.sup.mode == Mode.HOLD_BEARINGS:
+            d.hold_point = p.copy() if _finite(p) else d.hold_point
+    mode = d.sup.mode
+
+    alpha = ehat = None
+    x = policy.Situation(mode, p, v, dt, d.hold_point)
+    if mode == Mode.FLYING and cfg.is_leader:
+        if ls.tracker is None:
+            start = cfg.reference_config.start_position
+            p_start = np.asarray(start, float) if start is not None else (
+                d.hold_point if d.hold_point is not None else p)
+            # p_ref(t) = p_start + integral of v0 from the *shared* start: a leader that joins
+            # late catches up (saturated), so the leaders stay where the formation needs them
+            ls.tracker = LeaderTracker(cfg.reference, np.asarray(p_start, float), cfg.control.leader_kp)
+        x = replace(x, p_ref=ls.tracker.p_ref(tm), v0=v0)
+    elif mode == Mode.FLYING:
+        ctrl = d.ctrl
+        u = np.asarray(ctrl.step(dt, snap.g, snap.valid, v[None], v0[None], v0_dot[None], age=snap.age))[0]
+        ehat = np.asarray(getattr(ctrl, "E_hat", np.full((1, 3), np.nan)))[0]
+        vc = None
+        if cfg.control.setpoint != "acceleration" and hasattr(ctrl, "velocity_command"):
+            alpha = np.asarray(ctrl.alpha)[0] if hasattr(ctrl, "alpha") else None
+            vc = np.asarray(ctrl.velocity_command)[0]
+        x = replace(x, u=u, velocity_command=vc)
+    sp, ls.policy = policy.decide(d.policy, x, ls.policy)
+
+    safe, reasons = d.envelope.apply(sp, p, v, hold_position=d.hold_point)
+    if "non-finite" in reasons and "non-finite" not in d.reported:
+        d.reported.add("non-finite")
+        d.log.error("vehicle %s: non-finite setpoint replaced by a hold (%s)", d.id, sp)
+    if "outside-fence" in reasons:
+        if "fence" not in d.reported:
+            d.reported.add("fence")
+            d.record.note(f"geofence: outside {cfg.geofence.min}..{cfg.geofence.max}, returning")
+            d.log.warning("vehicle %s: outside the geofence at %s: commanding back inside", d.id,
+                          np.round(p, 2).tolist())
+    else:
+        d.reported.discard("fence")
+    ls.policy = policy.after_envelope(ls.policy, safe)
+    try:
+        d.sender.send(safe, time.monotonic())
+    except SetpointError as exc:  # cannot happen after the envelope; logged, never sent
+        d.log.error("vehicle %s: setpoint refused: %s", d.id, exc)
+    d.row(now, tm, snap, safe, (v0, alpha, ehat))
