@@ -12,7 +12,7 @@ The child reports its sim clock, worst lag and CPU time over the measurement win
 behind the schedule stayed < 50 ms, and every vehicle was in OFFBOARD. On a shared machine other
 processes steal the core, so the script also reports the CPU time the server needed per sim
 second ("core/s"); the CPU capacity is the largest N needing <= 0.9 core (10 % headroom). Ports: N >= 40 overlaps PX4's
-14540+k / 14580+k ranges, so the trial uses sim_bridge.server.CustomPortPlan with separate bases.
+14540+k / 14580+k ranges, so the trial uses offboard.core.ports.CustomPortPlan with separate bases.
 
     python benchmarks/sim_bridge_capacity.py [--counts 50,100,150,200,250] [--seconds 8]
 """
@@ -48,7 +48,7 @@ def grid_formation(n: int):
 
 
 def port_plan(n: int, offset: int):
-    from sim_bridge.server import CustomPortPlan
+    from offboard.core.ports import CustomPortPlan
     return CustomPortPlan(offset, vehicle_base=20000, client_base=20000 + n + 10, gcs_vehicle_base=20000 + 2 * n + 20,
                           gcs_port=20000 + 3 * n + 30, camera_base=20000 + 3 * n + 40,
                           truth_base=20000 + 4 * n + 50)

@@ -21,12 +21,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from offboard.formation_file import load_formation
 from sim_bridge import telemetry as tm
-from sim_bridge.estimator import DelayLine, compose, setpoint_of_row
-from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind
-from sim_bridge.position_control import VehicleLimits
 from sim_bridge.commander import Setpoint as Px4Setpoint
-from sim_bridge.server import SimBridge
+from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind
+from sim_bridge.estimator import DelayLine, compose, setpoint_of_row
 from sim_bridge.framing import FrameEncoder, decode_set_position_target_local_ned
+from sim_bridge.position_control import VehicleLimits
+from sim_bridge.server import SimBridge
 
 # ---------------------------------------------------------------- reference delay line (pre-vectorisation)
 
@@ -274,6 +274,23 @@ def test_setpoint_fast_decoder_matches_pymavlink_and_rejects_what_is_not_a_good_
 CUBE = Path(__file__).resolve().parents[1] / "configs" / "formations" / "cube.yaml"
 
 
+def reference_send_streams(sim, links: np.ndarray, cols: np.ndarray, snap: tm.Snapshot) -> None:
+    """The due streams through pymavlink, one message at a time: the oracle of the batched sender
+    (sim_bridge.senders.send_streams), swapped in as ``sim.send_streams``."""
+    used = []
+    for li, c in zip(links.tolist(), cols.tolist()):
+        k, kind = divmod(li, 2)
+        ln = sim.links[k][kind]
+        if ln.batch is None:
+            ln.batch = bytearray()
+            used.append(ln)
+        tm.send(ln.mav, tm.STREAMS[c], k, snap, sim.vehicles[k],
+                sim.counters[k]["bad_frames"] + sim.counters[k]["malformed"])
+    for ln in used:
+        ln.flush()
+        ln.batch = None
+
+
 class Capture(asyncio.DatagramProtocol):
     def __init__(self, port: int, log: list):
         self.port, self.log = port, log
@@ -293,7 +310,8 @@ async def capture_run(port_plan, fast: bool) -> list:
         sinks.append(tr)
     enc = mavlink2.MAVLink(None, srcSystem=245, srcComponent=190)
     sim = SimBridge(f, None, port_plan, speed=1.0, camera=False, seed=3)
-    sim.fast_telemetry = fast
+    if not fast:
+        sim.send_streams = lambda links, cols, snap: reference_send_streams(sim, links, cols, snap)
     await sim.start()
     sim._task.cancel()  # the test drives the clock: identical runs
     try:

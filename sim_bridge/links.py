@@ -1,0 +1,165 @@
+"""The simulator's MAVLink UDP links. Per vehicle k two links, as PX4 SITL: offboard (binds
+PortPlan.vehicle_offboard(k), sends to client_offboard(k)) and GCS (binds vehicle_gcs(k), sends to
+gcs()). Each link answers the peer that last sent it a valid MAVLink frame, and falls back to the
+default remote after ``peer_timeout_s`` of silence (PX4 locks onto its first sender for ever; this
+simulator recovers). Datagrams are handled in the protocol callbacks; no threads, no polling.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import asyncio  # noqa: E402
+import logging  # noqa: E402
+import math  # noqa: E402
+import socket  # noqa: E402
+import time  # noqa: E402
+from collections import Counter  # noqa: E402
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from sim_bridge.framing import decode_set_position_target_local_ned  # noqa: E402
+
+log = logging.getLogger("sim_bridge.links")
+
+AUTOPILOT_COMPONENT = 1
+OFFBOARD_LINK, GCS_LINK = 0, 1
+MAX_DATAGRAM = 1400  # bytes of MAVLink frames batched into one telemetry datagram (below a 1500 MTU)
+
+
+class Link(asyncio.DatagramProtocol):
+    """One MAVLink UDP link of one vehicle: a transmit codec (sysid k+1, compid 1), a receive
+    parser reset per datagram (a datagram is a unit: a truncated frame never merges into the next),
+    and the peer-following remote address. Received messages go to ``dispatcher.handle(link, msg)``;
+    a datagram that is exactly one SET_POSITION_TARGET_LOCAL_NED frame takes the fast path
+    (sim_bridge.framing, no pymavlink) to ``dispatcher.handle_setpoint(link, fields...)``."""
+
+    def __init__(self, dispatcher, k: int, kind: int, default_remote: tuple[str, int], counters: Counter,
+                 peer_timeout_s: float = 3.0):
+        self.dispatcher = dispatcher
+        self.peer_timeout_s = float(peer_timeout_s)
+        self.k = k
+        self.kind = kind
+        self.default_remote = default_remote
+        self.peer: tuple[str, int] | None = None
+        self.peer_seen = -math.inf
+        self.transport: asyncio.DatagramTransport | None = None
+        self.mav = mavlink2.MAVLink(self, srcSystem=k + 1, srcComponent=AUTOPILOT_COMPONENT)
+        self.parser = mavlink2.MAVLink(None, srcSystem=k + 1, srcComponent=AUTOPILOT_COMPONENT)
+        self.parser.robust_parsing = True
+        self.counters: Counter = counters
+        self.batch: bytearray | None = None  # collecting frames for one datagram when not None
+
+    # -- asyncio protocol ------------------------------------------------------------------------
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+        sock = transport.get_extra_info("socket")
+        if sock is not None:  # bursts from many clients must not overflow the default ~200 kB
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            except OSError:
+                pass
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.counters["datagrams"] += 1
+        if data[:1] == b"\xfd":
+            fast = decode_set_position_target_local_ned(data)
+            if fast is not None:  # the hot path: one valid setpoint frame, decoded without pymavlink
+                f = fast[2]
+                self.counters["frames"] += 1
+                self.peer = (addr[0], addr[1])
+                self.peer_seen = time.monotonic()
+                try:
+                    self.dispatcher.handle_setpoint(self, f[13], f[14], f[15], f[12], f[1], f[2], f[3], f[4],
+                                                    f[5], f[6], f[7], f[8], f[9], f[10], f[11])
+                except Exception:
+                    self.counters["handler_errors"] += 1
+                    log.exception("vehicle %d: error handling SET_POSITION_TARGET_LOCAL_NED", self.k + 1)
+                return
+        p = self.parser
+        try:
+            if len(data) > 11 and data[0] == 0xFD and len(data) == data[1] + 12 + (13 if data[2] & 1 else 0):
+                # the common case, one whole MAVLink 2 frame: decode it without the byte-wise parser
+                try:
+                    msgs = [p.decode(bytearray(data))]
+                except mavlink2.MAVError:
+                    self.counters["bad_frames"] += 1
+                    return
+                leftover = 0
+            else:
+                p.buf = bytearray()
+                p.buf_index = 0
+                p.expected_length = mavlink2.HEADER_LEN_V1 + 2
+                msgs = p.parse_buffer(data) or []
+                leftover = p.buf_len()
+        except Exception as exc:  # never let a datagram take the server down
+            self.counters["malformed"] += 1
+            log.debug("vehicle %d: unparsable datagram from %s: %s", self.k + 1, addr, exc)
+            return
+        if leftover:
+            self.counters["truncated"] += 1
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.counters["bad_frames"] += 1
+                continue
+            self.counters["frames"] += 1
+            self.peer = (addr[0], addr[1])
+            self.peer_seen = time.monotonic()
+            try:
+                self.dispatcher.handle(self, m)
+            except Exception:
+                self.counters["handler_errors"] += 1
+                log.exception("vehicle %d: error handling %s", self.k + 1, m.get_type())
+
+    def error_received(self, exc) -> None:  # e.g. ICMP port unreachable from a closed client
+        self.counters["send_errors"] += 1
+
+    # -- file-like for the transmit codec --------------------------------------------------------
+    def remote(self) -> tuple[str, int]:
+        if self.peer is not None and time.monotonic() - self.peer_seen < self.peer_timeout_s:
+            return self.peer
+        return self.default_remote
+
+    def write(self, buf: bytes) -> None:
+        self.counters["sent"] += 1
+        if self.batch is not None:
+            if len(self.batch) + len(buf) > MAX_DATAGRAM:
+                self.flush()
+            self.batch += buf
+        elif self.transport is not None and not self.transport.is_closing():
+            self.transport.sendto(buf, self.remote())
+
+    def send_frames(self, frames: list[bytes]) -> None:
+        """Frames already encoded with this link's next sequence numbers: advance the codec's
+        sequence and send them batched exactly as ``write`` + ``flush`` would."""
+        mav = self.mav
+        n = len(frames)
+        mav.seq = (mav.seq + n) % 256
+        mav.total_packets_sent += n
+        mav.total_bytes_sent += sum(map(len, frames))
+        self.counters["sent"] += n
+        parts: list[bytes] = []
+        size = 0
+        for f in frames:
+            if size + len(f) > MAX_DATAGRAM and parts:
+                self._send_datagram(b"".join(parts))
+                parts, size = [], 0
+            parts.append(f)
+            size += len(f)
+        if parts:
+            self._send_datagram(b"".join(parts))
+
+    def _send_datagram(self, data: bytes) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.sendto(data, self.remote())
+            self.counters["datagrams_sent"] += 1
+
+    def flush(self) -> None:
+        """Send the frames collected since the last flush as one datagram (PX4 batches frames too)."""
+        if self.batch and self.transport is not None and not self.transport.is_closing():
+            self.transport.sendto(bytes(self.batch), self.remote())
+            self.counters["datagrams_sent"] += 1
+        if self.batch is not None:
+            self.batch.clear()
