@@ -130,3 +130,28 @@ def test_supervisor_link_loss():
     assert s.link(2.0, 10.0) is None  # once
     s2 = Supervisor(bearing_loss_s=1.0, link_loss_s=3.0, mode=Mode.FLYING)
     assert s2.link(0.0, math.nan).new == Mode.LINK_LOST  # never heard: lost
+
+
+def test_supervisor_offboard_exit_rules():
+    """In flight: a mode change right after a gap in our own stream is ours to undo (restart);
+    one without such a gap, lasting > max(2 s, 2/3 link_loss_s), is a pilot's (left); a stall restarts."""
+    s = Supervisor(bearing_loss_s=1.0, link_loss_s=6.0, mode=Mode.FLYING)
+    s.begin_flight(100.0)
+    assert s.offboard(0.0, 100.02, "OFFBOARD", False, 0.8) is None
+    action, reason, tr = s.offboard(0.7, 100.72, "HOLD", False, 0.8)  # tick 0.7 s late, PX4 in HOLD
+    assert action == "restart" and "gap in our own setpoint stream" in reason and tr.new == Mode.HANDSHAKE
+
+    s = Supervisor(bearing_loss_s=1.0, link_loss_s=6.0, mode=Mode.FLYING)
+    s.begin_flight(0.0)
+    for k in range(1, 400):  # 20 ms ticks, the vehicle taken out of OFFBOARD from t = 1 s
+        got = s.offboard(0.02 * k, 0.02 * k, "OFFBOARD" if k < 50 else "POSCTL", False, 0.8)
+        if got is not None:
+            break
+    assert got[0] == "left" and "POSCTL" in got[1] and got[2] is None
+    assert 0.02 * k - 1.0 == pytest.approx(4.0, abs=0.03)  # max(2, 2/3 * 6) s out of OFFBOARD
+    assert s.mode == Mode.FLYING  # no transition: the stop action decides what to log
+
+    s = Supervisor(bearing_loss_s=1.0, link_loss_s=3.0, mode=Mode.FLYING)
+    s.begin_flight(0.0)
+    action, reason, tr = s.offboard(0.02, 0.02, "OFFBOARD", True, 0.8)
+    assert action == "restart" and "stalled > 0.8 s" in reason and s.mode == Mode.HANDSHAKE
