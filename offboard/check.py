@@ -35,12 +35,10 @@ def describe(f: Formation) -> str:
 
 
 def _is_drone_config(path: str) -> bool:
-    """A mapping with a ``vehicle`` section (a file that does not parse is reported by either loader)."""
-    try:
-        data = LocatedYaml(path).data
-    except ConfigError:
-        return False
-    return isinstance(data, dict) and "vehicle" in data
+    """A mapping with a ``vehicle`` section; raises ConfigError for a file that is no YAML mapping."""
+    data = LocatedYaml(path).mapping("vehicle, formation, ... (a drone config) or agents, leaders, edges, frame "
+                                     "(a formation file)")
+    return "vehicle" in data
 
 
 def run(args) -> int:

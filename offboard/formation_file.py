@@ -36,9 +36,13 @@ def _positions(y: LocatedYaml, key: str, wanted, d_hint=None):
     if extra:
         raise y.error(key, f"unknown agents {sorted(extra)}")
     try:
-        return np.array(out, dtype=float)
+        pos = np.array(out, dtype=float)
     except ValueError:
         raise y.error(key, "positions must all have the same dimension") from None
+    same = np.flatnonzero(np.all(pos[:, None] == pos[None, :], axis=-1).sum(axis=1) > 1)
+    if same.size:
+        raise y.error(f"{key}.{wanted[same[-1]]}", f"same position as agent {wanted[same[0]]}: {out[same[-1]]}")
+    return pos
 
 
 def _number(x) -> bool:
@@ -66,6 +70,8 @@ def load_formation(path: str | Path) -> Formation:
         agents = data["agents"]
         if not _ids(agents):
             raise y.error("agents", f"must be a list of integer ids, got {agents!r}")
+        if len(set(agents)) != len(agents):
+            raise y.error("agents", f"duplicate ids in {agents}")
         leaders = data["leaders"]
         if not _ids(leaders):
             raise y.error("leaders", f"must be a list of integer ids, got {leaders!r}")

@@ -53,9 +53,10 @@ class LocatedYaml:
         try:
             loader = yaml.SafeLoader(text)
             node = loader.get_single_node()
-            if node is not None:
-                self._index(node, "")
-            self.data: Any = loader.construct_document(node) if node is not None else None
+            if node is None:
+                raise ConfigError(f"{self.path}:1: {DOCUMENT}: empty file (comments only)")
+            self._index(node, "")
+            self.data: Any = loader.construct_document(node)
         except yaml.MarkedYAMLError as exc:
             mark = exc.problem_mark or exc.context_mark
             line = mark.line + 1 if mark is not None else 1
@@ -161,7 +162,7 @@ def _path_at_error(text: str) -> str:
         pass
     out = ""
     for frame in stack:
-        if frame[0] == "map" and frame[1] not in (None, "", "?"):
+        if frame[0] == "map" and frame[1] not in (None, "", "?") and not frame[2]:  # inside this key's value
             out += f".{frame[1]}" if out else str(frame[1])
     return out
 

@@ -1,0 +1,15 @@
+# breaks: agent 4 connected to no one
+# expect: line 7: edges
+name: triangle_plus
+frame: ned
+agents: [1, 2, 3, 4]
+leaders: [1, 2]
+edges:
+  - [1, 2]
+  - [1, 3]
+  - [2, 3]
+nominal_positions:
+  1: [0, 0, 0]
+  2: [4, 0, 0]
+  3: [2, 3, 0]
+  4: [2, 1, -2]

@@ -1,0 +1,17 @@
+# breaks: agent id listed twice
+# expect: line 5: agents
+name: triangle_plus
+frame: ned
+agents: [1, 2, 3, 3]  # <-- broken here
+leaders: [1, 2]
+edges:
+  - [1, 2]
+  - [1, 3]
+  - [2, 3]
+  - [3, 4]
+  - [1, 4]
+nominal_positions:
+  1: [0, 0, 0]
+  2: [4, 0, 0]
+  3: [2, 3, 0]
+  4: [2, 1, -2]

@@ -1,0 +1,16 @@
+# breaks: non-rigid: agent 4 has a single bearing (target not unique)
+# expect: line 7: edges
+name: triangle_plus
+frame: ned
+agents: [1, 2, 3, 4]
+leaders: [1, 2]
+edges:
+  - [1, 2]
+  - [1, 3]
+  - [2, 3]
+  - [3, 4]
+nominal_positions:
+  1: [0, 0, 0]
+  2: [4, 0, 0]
+  3: [2, 3, 0]
+  4: [2, 1, -2]
