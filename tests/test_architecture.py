@@ -97,6 +97,10 @@ def allowed(importer: str, imported: str) -> bool:
     return any(under(imported, x) for x in ok)
 
 
+def where(path: Path, line: int) -> str:
+    return f"{path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}:{line}"
+
+
 def direct_violations() -> list[str]:
     bad = []
     for name, path in MODULES.items():
@@ -104,9 +108,9 @@ def direct_violations() -> list[str]:
         for mod, line in imports(name, path):
             hit = next((f for f in forbidden if under(mod, f)), None)
             if hit and not allowed(name, mod):
-                bad.append(f"{path.relative_to(ROOT)}:{line}: {name} imports {mod} (forbidden: {hit})")
+                bad.append(f"{where(path, line)}: {name} imports {mod} (forbidden: {hit})")
         if under(name, "offboard.core") and "file" not in CORE_IO_ALLOWED.get(name, set()):
-            bad += [f"{path.relative_to(ROOT)}:{line}: {name} calls {call}() (file I/O in the core)"
+            bad += [f"{where(path, line)}: {name} calls {call}() (file I/O in the core)"
                     for call, line in file_calls(path)]
     return bad
 
@@ -149,11 +153,19 @@ def test_the_scan_sees_the_real_modules():
     assert "offboard.control" in reach("offboard.sim.scenario")
 
 
-def test_the_scan_catches_a_forbidden_import(tmp_path):
+def test_the_scan_catches_a_forbidden_import(tmp_path, monkeypatch):
     p = tmp_path / "bad.py"
     p.write_text("import os\n\ndef f():\n    from offboard.mavlink import link\n    return open('x')\n")
     assert ("offboard.mavlink.link", 4) in imports("sim_bridge.bad", p)
     assert ("open", 5) in file_calls(p)
+    core = tmp_path / "core_bad.py"
+    core.write_text("import numpy\nfrom offboard.core import rotation\nimport yaml\n")
+    monkeypatch.setitem(MODULES, "sim_bridge.bad", p)
+    monkeypatch.setitem(MODULES, "offboard.core.bad", core)
+    assert [b.split(": ", 1)[1] for b in direct_violations()] == [
+        "sim_bridge.bad imports offboard.mavlink (forbidden: offboard.mavlink)",
+        "sim_bridge.bad imports offboard.mavlink.link (forbidden: offboard.mavlink)",
+        "offboard.core.bad imports yaml (forbidden: yaml)"]
 
 
 def test_no_forbidden_direct_import():
