@@ -21,11 +21,12 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
 
-from .measurement import COV_SYMMETRY_TOL, FRAMES, BearingMeasurement
+from .measurement import FRAMES, BearingMeasurement, covariance_problem_2x2
 
 VERSION = 1
 MAX_DATAGRAM = 65000
@@ -126,17 +127,20 @@ def decode(data: bytes, **limits) -> list[BearingMeasurement]:
 
 
 def _is_int(x) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
+    return type(x) is int  # json gives exact types: bool is not an id
 
 
 def _to_float(x) -> float | None:
     """A JSON number as float; None for anything else (bools, strings, integers beyond float)."""
-    if isinstance(x, bool) or not isinstance(x, (int, float)):
-        return None
-    try:
-        return float(x)
-    except OverflowError:
-        return None
+    tx = type(x)
+    if tx is float:
+        return x
+    if tx is int:
+        try:
+            return float(x)
+        except OverflowError:
+            return None
+    return None
 
 
 def _parse(data) -> dict:
@@ -206,7 +210,7 @@ def _structure(it, k: int):
     if not _is_int(nid):
         return Rejection(k, None, "bad_id", f"id: must be an integer agent id, got {nid!r:.40}")
     u = it.get("u")
-    vec = [_to_float(x) for x in u] if isinstance(u, list) and len(u) == 3 else None
+    vec = [_to_float(x) for x in u] if type(u) is list and len(u) == 3 else None
     if vec is None or None in vec:
         return Rejection(k, nid, "bad_shape", "u: must be a list of 3 numbers")
     ts = _to_float(it["t"]) if "t" in it else None
@@ -229,70 +233,65 @@ def _structure(it, k: int):
     return nid, vec, ts, sigma, cov, pred
 
 
+def _value_problem(vehicle, nid, u, ts, sigma, cov, known, now, max_age_s, max_future_s, unit_tol):
+    """The first value problem of one structurally valid bearing, in the order of
+    ``BearingMeasurement.check()``, as (reason, detail); None if it is valid. Plain floats: a
+    frame holds a few bearings, for which numpy's per-call overhead is ~10x the work."""
+    if not all(map(math.isfinite, u)):
+        return "nan", "u: not finite"
+    norm = math.hypot(u[0], u[1], u[2])
+    if norm < 1e-9:
+        return "zero", "u: zero vector"
+    if abs(norm - 1.0) > unit_tol:
+        return "non_unit", f"u: not unit (norm {norm:.4g})"
+    if not math.isfinite(ts):
+        return "bad_timestamp", "t: not finite"
+    if sigma is not None and not (math.isfinite(sigma) and sigma >= 0):
+        return "bad_sigma", f"sigma: must be finite and >= 0, got {sigma}"
+    if cov is not None:
+        (a, b), (c, d) = cov
+        if not all(map(math.isfinite, (a, b, c, d))):
+            return "bad_covariance", "cov: not finite"
+        why = covariance_problem_2x2(a, b, c, d)
+        if why:
+            return "bad_covariance", "cov: " + why
+    if nid == vehicle:
+        return "self_bearing", "id: the observer itself"
+    if known is not None and nid not in known:
+        return "unknown_neighbour", f"id: {nid} is not a neighbour"
+    if now is not None and max_future_s is not None and ts - now > max_future_s:
+        return "future", f"t: {ts - now:.3f} s ahead of now (max {max_future_s})"
+    if now is not None and max_age_s is not None and now - ts > max_age_s:
+        return "stale", f"t: {now - ts:.3f} s old (max {max_age_s})"
+    return None
+
+
 def _bearings(items, vehicle, frame, t, neighbours, now, max_age_s, max_future_s, unit_tol):
     rejected: list[Rejection] = []
-    parsed = []  # (index, id, u, t, sigma, cov, predicted)
+    valid = []  # (index, id, u, t, sigma, cov, predicted)
+    known = None if neighbours is None else (neighbours if isinstance(neighbours, (set, frozenset))
+                                             else set(int(a) for a in neighbours))
     for k, it in enumerate(items):
         s = _structure(it, k)
         if isinstance(s, Rejection):
             rejected.append(s)
+            continue
+        nid, u, ts, sigma, cov, pred = s
+        ts = t if ts is None else ts  # no own "t": the frame's
+        why = _value_problem(vehicle, nid, u, ts, sigma, cov, known, now, max_age_s, max_future_s, unit_tol)
+        if why:
+            rejected.append(Rejection(k, nid, *why))
         else:
-            parsed.append((k,) + s)
-    if not parsed:
-        return [], tuple(rejected)
-    idx = np.array([p[0] for p in parsed])
-    ids = np.array([p[1] for p in parsed], dtype=object)  # JSON integers may exceed int64
-    u = np.array([p[2] for p in parsed], dtype=float)
-    ts = np.array([t if p[3] is None else p[3] for p in parsed], dtype=float)  # no own "t": the frame's
-    has_sigma = np.array([p[4] is not None for p in parsed])
-    sigma = np.array([p[4] if p[4] is not None else 0.0 for p in parsed], dtype=float)
-    has_cov = np.array([p[5] is not None for p in parsed])
-    cov = np.array([p[5] if p[5] is not None else [[0.0, 0.0], [0.0, 0.0]] for p in parsed], dtype=float)
-
-    # value checks, vectorised over the frame's bearings, in the order of BearingMeasurement.check()
-    with np.errstate(invalid="ignore", over="ignore"):
-        finite = np.all(np.isfinite(u), axis=1)
-        norm = np.linalg.norm(np.where(finite[:, None], u, 0.0), axis=1)
-        cov_finite = np.all(np.isfinite(cov), axis=(1, 2))
-        c = np.where(cov_finite[:, None, None], cov, 0.0)
-        scale = np.max(np.abs(c), axis=(1, 2))
-        n = c / np.where(scale > 0, scale, 1.0)[:, None, None]  # scaled: tiny entries must not underflow
-        off = 0.5 * (n[:, 0, 1] + n[:, 1, 0])
-        det = n[:, 0, 0] * n[:, 1, 1] - off * off
-        cov_ok = cov_finite & (np.abs(c[:, 0, 1] - c[:, 1, 0]) <= COV_SYMMETRY_TOL * scale) & \
-            (c[:, 0, 0] >= 0) & (c[:, 1, 1] >= 0) & (det >= -1e-12)
-        bad = [("nan", ~finite, "u: not finite"),
-               ("zero", finite & (norm < 1e-9), "u: zero vector"),
-               ("non_unit", finite & (norm >= 1e-9) & (np.abs(norm - 1.0) > unit_tol), "u: not unit (norm {norm:.4g})"),
-               ("bad_timestamp", ~np.isfinite(ts), "t: not finite"),
-               ("bad_sigma", has_sigma & ~(np.isfinite(sigma) & (sigma >= 0)), "sigma: must be finite and >= 0, got {sigma}"),
-               ("bad_covariance", has_cov & ~cov_ok, "cov: not a finite symmetric positive semi-definite 2x2 matrix"),
-               ("self_bearing", np.array([a == vehicle for a in ids], bool), "id: the observer itself")]
-        if neighbours is not None:
-            known = set(int(a) for a in neighbours)
-            bad.append(("unknown_neighbour", np.array([a not in known for a in ids]), "id: not a neighbour"))
-        if now is not None and max_future_s is not None:
-            bad.append(("future", ts - now > max_future_s, "t: {ahead:.3f} s ahead of now"))
-        if now is not None and max_age_s is not None:
-            bad.append(("stale", now - ts > max_age_s, "t: {age:.3f} s old"))
-    masks = np.stack([m for _, m, _ in bad])
-    first = np.where(masks.any(axis=0), np.argmax(masks, axis=0), -1)
+            valid.append((k, nid, u, ts, sigma, cov, pred))
     # duplicates: every bearing to an id that occurs more than once among the otherwise valid ones
-    ok = first < 0
-    vals, counts = np.unique(ids[ok].astype(str), return_counts=True) if ok.any() else ([], [])
-    dup_ids = {v for v, n in zip(vals, counts) if n > 1}
+    seen = Counter(v[1] for v in valid)
     ms = []
-    for r in range(len(parsed)):
-        k, nid = int(idx[r]), parsed[r][1]
-        if first[r] >= 0:
-            reason, _, fmt = bad[first[r]]
-            detail = fmt.format(norm=norm[r], sigma=sigma[r], ahead=ts[r] - (now or 0.0), age=(now or 0.0) - ts[r])
-            rejected.append(Rejection(k, nid, reason, detail))
-        elif str(nid) in dup_ids:
+    for k, nid, u, ts, sigma, cov, pred in valid:
+        if seen[nid] > 1:
             rejected.append(Rejection(k, nid, "duplicate", f"id: {nid} appears more than once in the frame"))
         else:
-            ms.append(BearingMeasurement(vehicle, int(nid), u[r], frame, float(ts[r]),
-                                         float(sigma[r]) if has_sigma[r] else None,
-                                         cov[r] if has_cov[r] else None, bool(parsed[r][6])))
-    rejected.sort(key=lambda j: j.index)
+            ms.append(BearingMeasurement(vehicle, nid, np.array(u), frame, ts, sigma,
+                                         None if cov is None else np.array(cov), pred))
+    if rejected:
+        rejected.sort(key=lambda j: j.index)
     return ms, tuple(rejected)

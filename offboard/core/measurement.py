@@ -60,7 +60,7 @@ class BearingMeasurement:
                 return "bad_covariance", "covariance must be a finite 2x2 matrix"
             why = covariance_problem(c)
             if why:
-                return "bad_covariance", why
+                return "bad_covariance", "covariance is " + why
         if not isinstance(self.predicted, (bool, np.bool_)):
             return "bad_predicted", f"predicted must be a boolean, got {self.predicted!r}"
         if self.observer == self.neighbour:
@@ -69,14 +69,21 @@ class BearingMeasurement:
 
 
 def covariance_problem(c: np.ndarray) -> str | None:
-    """Why a finite 2x2 matrix is not a covariance (symmetric positive semi-definite), or None.
-    A 2x2 symmetric matrix is PSD iff both diagonal entries and the determinant are >= 0."""
-    scale = float(np.max(np.abs(c)))
-    if abs(c[0, 1] - c[1, 0]) > COV_SYMMETRY_TOL * scale:
-        return f"covariance is not symmetric ({c[0, 1]:.3g} vs {c[1, 0]:.3g})"
-    n = c / scale if scale > 0 else c  # scaled to 1: the determinant of tiny entries must not underflow to 0
-    off = 0.5 * (n[0, 1] + n[1, 0])
-    det = n[0, 0] * n[1, 1] - off * off
-    if c[0, 0] < 0 or c[1, 1] < 0 or det < -1e-12:
-        return f"covariance is not positive semi-definite (diagonal {c[0, 0]:.3g}, {c[1, 1]:.3g}, determinant {det:.3g})"
+    """Why a finite 2x2 matrix is not a covariance (symmetric positive semi-definite), or None."""
+    return covariance_problem_2x2(float(c[0, 0]), float(c[0, 1]), float(c[1, 0]), float(c[1, 1]))
+
+
+def covariance_problem_2x2(a: float, b: float, c: float, d: float) -> str | None:
+    """``covariance_problem`` of the finite matrix [[a, b], [c, d]] in plain floats. A symmetric
+    2x2 matrix is PSD iff both diagonal entries and the determinant are >= 0; the determinant is
+    taken on the matrix scaled to 1, so that tiny entries do not underflow to 0."""
+    scale = max(abs(a), abs(b), abs(c), abs(d))
+    if abs(b - c) > COV_SYMMETRY_TOL * scale:
+        return f"not symmetric ({b:.3g} vs {c:.3g})"
+    if scale > 0:
+        a, b, c, d = a / scale, b / scale, c / scale, d / scale
+    off = 0.5 * (b + c)
+    det = a * d - off * off
+    if a < 0 or d < 0 or det < -1e-12:
+        return f"not positive semi-definite (diagonal {a * scale:.3g}, {d * scale:.3g})"
     return None
