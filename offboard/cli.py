@@ -13,7 +13,7 @@ SUBCOMMANDS = {
     "sim": ("offboard.sim.world_adapter", "run the MAVLink multi-vehicle simulator"),
     "run": ("offboard.daemon_cli", "run the per-drone formation daemon from a config"),
     "plot": ("offboard.plot", "plot flight logs"),
-    "demo": ("offboard.demo", "fly a formation in the built-in simulator, one daemon per drone"),
+    "demo": ("offboard.demo.cli", "fly a formation in the built-in simulator, one daemon per drone"),
     "camera": ("offboard.bearings.virtual_camera", "SITL virtual camera: bearings from GCS telemetry"),
 }
 

@@ -327,75 +327,13 @@ def config_from_dict(data: dict, base_dir: str | Path = ".", source: str = "<mem
     return build_config(LocatedYaml.from_data(copy.deepcopy(data), source), Path(base_dir))
 
 
-# ---------------------------------------------------------------- swarm generator
+def __getattr__(name: str):
+    """The swarm-config generator moved to offboard/demo/setup.py (issue 10); shim removed in the final pass."""
+    if name in ("swarm_documents", "swarm_configs", "write_swarm_configs"):
+        from .demo import setup
 
-
-def swarm_documents(formation_path: str | Path, *, port_offset: int = 0, law: str = "ndo_backstepping",
-                    setpoint: str = "velocity", rate_hz: float = 50.0, gains: dict | None = None,
-                    reference: dict | None = None, on_stop: str = "hold", log_dir: str = "logs",
-                    start_positions: dict | None = None, homes=None, altitude: float = 5.0, scale: float = 1.0,
-                    extra: dict | None = None, host: str = "127.0.0.1",
-                    formation_ref: str | None = None) -> list[dict]:
-    """Config documents for every agent of a formation flown by the built-in simulator or PX4
-    SITL (instance k = agent ids[k]: sysid k+1, link udpin 14540+k+o, bearings 15540+k+o).
-
-    ``start_positions``: {agent id: local NED point} for leaders; or ``homes`` (n, 3): the world
-    NED origin of each vehicle's LOCAL_NED frame (the simulator's ``world.home_ned``), from which
-    each leader's start position is computed as its place in the formation's target shape lifted
-    so that the lowest agent flies at ``altitude``, after scaling it by ``scale`` (bearings are
-    scale-free: the leaders' separation sets the formation's size). ``extra``: sections merged into every
-    document (e.g. {"limits": {...}}). ``formation_ref``: the path written into the documents
-    (default: the absolute formation path).
-    """
-    from .ports import PortPlan
-
-    plan = PortPlan(port_offset)
-    f = load_formation(formation_path)
-    if homes is not None and start_positions is None:
-        shape = scale * f.embed_3d().to_frame("ned").target()
-        shape[:, 2] += -altitude - shape[:, 2].max()
-        homes = np.asarray(homes, float).reshape(f.n, 3)
-        start_positions = {a: (shape[k] - homes[k]).round(6).tolist() for k, a in enumerate(f.ids) if f.is_leader(a)}
-    docs = []
-    for k, a in enumerate(f.ids):
-        doc: dict = {
-            "vehicle": {"id": a, "sysid": k + 1, "url": f"udpin://{host}:{plan.client_offboard(k)}"},
-            "formation": formation_ref or str(Path(formation_path).resolve()),
-            "role": "leader" if f.is_leader(a) else "follower",
-            "control": {"law": law, "setpoint": setpoint, "rate_hz": rate_hz, "gains": dict(gains or {})},
-            "bearings": {"source": "udp", "host": host, "port": plan.camera(k)},
-            "start": {"altitude": float(altitude)},
-            "reference": dict(reference or {"profile": "static"}),
-            "on_stop": on_stop,
-            "log": {"dir": str(log_dir)},
-        }
-        if start_positions and a in start_positions and f.is_leader(a):
-            doc["reference"]["start_position"] = [float(x) for x in start_positions[a]]
-        for key, val in (extra or {}).items():
-            doc[key] = {**doc.get(key, {}), **val} if isinstance(val, dict) else val
-        docs.append(doc)
-    return docs
-
-
-def swarm_configs(formation_path: str | Path, **kwargs) -> list[DroneConfig]:
-    """Validated DroneConfigs for every agent (see ``swarm_documents`` for the keywords)."""
-    return [config_from_dict(d, ".", f"<swarm {Path(formation_path).name} agent {d['vehicle']['id']}>")
-            for d in swarm_documents(formation_path, **kwargs)]
-
-
-def write_swarm_configs(out_dir: str | Path, formation_path: str | Path, **kwargs) -> list[Path]:
-    """Write ``drone<ID>.yaml`` per agent into ``out_dir`` (validated first); returns the paths."""
-    import yaml
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for d in swarm_documents(formation_path, **kwargs):
-        config_from_dict(d, ".")
-        p = out / f"drone{d['vehicle']['id']}.yaml"
-        p.write_text(yaml.safe_dump(d, sort_keys=False))
-        paths.append(p)
-    return paths
+        return getattr(setup, name)
+    raise AttributeError(f"module 'offboard.config' has no attribute {name!r}")
 
 
 def dataclass_field_names(cls) -> list[str]:

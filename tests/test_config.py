@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from offboard.config import (DAEMON_GAINS, SCHEMA_PATH, SECTIONS, config_from_dict, load_config, schema,
-                             swarm_configs, swarm_documents, write_swarm_configs)
+from offboard.config import DAEMON_GAINS, SCHEMA_PATH, SECTIONS, config_from_dict, load_config, schema
+from offboard.demo.setup import swarm_configs, swarm_documents, write_swarm_configs
 from offboard.core.configfile import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -113,14 +113,15 @@ def test_a_crashing_daemon_fails_the_demo_with_its_stderr_tail(tmp_path, monkeyp
     minute; the demo must stop them, show daemon 3's stderr and exit 1."""
     import sys
 
-    from offboard import cli, demo
+    import offboard.demo.run as demo_run
+    from offboard import cli
 
     code = ("import sys, time\n"
             "if sys.argv[1].endswith('drone3.yaml'):\n"
             "    sys.stderr.write('Traceback: boom in vehicle 3\\n'); sys.exit(3)\n"
             "time.sleep(60)\n")
-    monkeypatch.setattr(demo, "DAEMON_COMMAND", [sys.executable, "-c", code])
-    monkeypatch.setattr(demo, "LAUNCH_STAGGER_S", 0.0)
+    monkeypatch.setattr(demo_run, "DAEMON_COMMAND", [sys.executable, "-c", code])
+    monkeypatch.setattr(demo_run, "LAUNCH_STAGGER_S", 0.0)
     monkeypatch.setattr(sys, "argv", list(sys.argv))  # cli.main rewrites sys.argv
     rc = cli.main(["demo", "--formation", "pentagon", "--duration", "20", "--quiet", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
@@ -144,7 +145,7 @@ def _report(tmp_path, f, end, capsys):
     tr = _trace(f, start, end, duration=10.0)
     cpu = dict(wall_s=60.0, simulator_percent=20.0, per_daemon_percent=10.0, cores_used=1.0, cpu_count=2,
                simulator_realtime_factor=1.0, simulator_max_lag_s=0.01, load_average_1min_at_end=1.0)
-    args = argparse.Namespace(duration=10.0, final_window=2.0, scenario="constant", law="ndo_backstepping",
+    args = argparse.Namespace(duration=10.0, final_window=2.0, profile="constant", law="ndo_backstepping",
                               setpoint="velocity", noise_deg=0.5)
     res = RunResult(tr, 60.0, cpu, [], [], False)
     code = report(args, f, res, tmp_path, 0.05)

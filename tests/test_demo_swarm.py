@@ -1,4 +1,4 @@
-"""offboard.swarm: child processes in their own groups, stopped with SIGTERM then SIGKILL, crashes
+"""offboard.demo.processes: child processes in their own groups, stopped with SIGTERM then SIGKILL, crashes
 reported with their stderr tail. Real OS processes (python -c), no mocks."""
 
 import asyncio
@@ -6,7 +6,7 @@ import os
 import sys
 import time
 
-from offboard.swarm import Swarm, proc_cpu_seconds, tail
+from offboard.demo.processes import Swarm, proc_cpu_seconds, tail
 
 
 def _alive(pid: int) -> bool:
