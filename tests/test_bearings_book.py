@@ -129,3 +129,22 @@ def test_book_never_outputs_a_non_unit_or_nan_bearing(batches, yaw, pitch):
         assert np.all(np.isfinite(s.g)) and np.all(np.isfinite(s.sigma))
         np.testing.assert_allclose(np.linalg.norm(s.g[s.valid], axis=1), 1.0, atol=1e-12)
     assert book.accepted_total + sum(book.dropped_totals.values()) == total
+
+
+def test_snapshot_in_the_order_the_book_was_given_the_controllers_edge_order():
+    """The daemon gives the book its EdgeSet's neighbour order: the arrays go to the law as they are."""
+    from offboard.config import load_config
+    from offboard.control import EdgeSet
+
+    cfg = load_config("configs/drones/sim-cube/drone3.yaml")
+    f = cfg.formation
+    edge_ids = [f.ids[j] for j in EdgeSet.for_agents(f, [cfg.vehicle.id]).neighbour]
+    book = BearingBook(cfg.vehicle.id, edge_ids)
+    vecs = {a: np.eye(3)[k % 3] * (1 if k < 3 else -1) for k, a in enumerate(edge_ids)}
+    book.ingest([bm(nb=a, v=u, obs=cfg.vehicle.id) for a, u in reversed(vecs.items())], NOW)
+    snap = book.snapshot(NOW)
+    assert snap.ids.tolist() == edge_ids and snap.valid.all()
+    assert np.array_equal(snap.g, np.array([vecs[a] for a in edge_ids]))
+    near_unit = bm(nb=edge_ids[0], v=[1.0005, 0.0, 0.0], obs=cfg.vehicle.id, t=NOW + 0.01)
+    assert book.ingest([near_unit], NOW + 0.01).accepted == 1  # within the one tolerance (1e-3) ...
+    assert np.linalg.norm(book.snapshot(NOW + 0.01).g[0]) == 1.0  # ... and made exactly unit once

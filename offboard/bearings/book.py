@@ -68,7 +68,7 @@ class BearingBook:
 
     def __init__(self, observer_id: int, neighbour_ids, max_age_s: float = 0.5,
                  max_future_s: float = 0.05, *, accept_predicted: bool = True,
-                 default_sigma_rad: float = float(np.radians(1.0)), unit_tol: float = 1e-3):
+                 default_sigma_rad: float = float(np.radians(1.0))):
         self.observer_id = int(observer_id)
         self.ids = np.asarray([int(a) for a in neighbour_ids], dtype=int)
         if len(set(self.ids.tolist())) != self.ids.size:
@@ -81,7 +81,6 @@ class BearingBook:
         self.max_future_s = float(max_future_s)
         self.accept_predicted = accept_predicted
         self.default_sigma_rad = float(default_sigma_rad)
-        self.unit_tol = float(unit_tol)
         self._slot = {a: k for k, a in enumerate(self.ids.tolist())}
         k = self.ids.size
         self._g = np.zeros((k, 3))
@@ -108,7 +107,7 @@ class BearingBook:
             if not isinstance(m, BearingMeasurement):
                 drop("bad_shape", m, f"not a BearingMeasurement: {type(m).__name__}")
                 continue
-            found = m.check(self.unit_tol)
+            found = m.check()  # the unit-norm tolerance is BearingMeasurement's, the only one
             if found is not None:
                 drop(found[0], m, found[1])
             elif m.observer != self.observer_id:
@@ -137,7 +136,7 @@ class BearingBook:
                     q, known = attitude.at_many(ts[body])
                 g[body] = att.rotate(q, g[body])
                 ok[np.flatnonzero(body)[~known]] = False
-            g /= np.linalg.norm(g, axis=-1, keepdims=True)  # within unit_tol: make exactly unit
+            g /= np.linalg.norm(g, axis=-1, keepdims=True)  # within check()'s tolerance: make exactly unit
             for r in np.flatnonzero(~ok):
                 drop("no_attitude", keep[r][1], f"no attitude at t = {ts[r]:.3f}")
             # in timestamp order so that the newest of the batch wins; ties: the later one wins

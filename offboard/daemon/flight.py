@@ -32,12 +32,33 @@ class LoopState:
 async def fly(d) -> str:
     """Run the loop of daemon ``d`` with its sender's watchdog as a sibling task; returns
     "link_lost", "restart" (re-enter OFFBOARD), "stop" or "left_offboard"."""
-    async with asyncio.TaskGroup() as tg:
-        watch = tg.create_task(d.sender.watch(), name=f"watch-{d.id}")
+    async def watch():
         try:
-            return await _loop(d, watch)
+            return await d.sender.watch()
+        except Exception as e:  # re-raised by the loop, as itself
+            return e
+
+    error: Exception | None = None
+    async with asyncio.TaskGroup() as tg:
+        task = tg.create_task(watch(), name=f"watch-{d.id}")
+        try:
+            result = await _loop(d, task)
+        except Exception as e:  # raised after the group, as itself (not as an ExceptionGroup)
+            error = e
         finally:
-            watch.cancel()
+            task.cancel()
+    if error is not None:
+        raise error
+    return result
+
+
+def _stalled(watch: asyncio.Task) -> bool:
+    if not watch.done():
+        return False
+    got = watch.result()
+    if isinstance(got, Exception):
+        raise got
+    return bool(got)
 
 
 async def _loop(d, watch: asyncio.Task) -> str:
@@ -76,8 +97,7 @@ async def _loop(d, watch: asyncio.Task) -> str:
         if d.sup.mode == Mode.LINK_LOST:
             d.row(now, tm)
             return "link_lost"
-        verdict = d.sup.offboard(now, time.monotonic(), st.mode, watch.done() and watch.result(),
-                                 d.sender.stall_timeout)
+        verdict = d.sup.offboard(now, time.monotonic(), st.mode, _stalled(watch), d.sender.stall_timeout)
         if verdict is not None:
             action, reason, tr = verdict
             d.note(tr)

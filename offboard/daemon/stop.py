@@ -39,7 +39,7 @@ async def stop_action(d) -> None:
             await asyncio.sleep(HOLD_STREAM_PERIOD_S)
 
     timeout = d.cfg.timeouts.mode_confirm_s
-    ok = False
+    ok, error = False, None
     async with asyncio.TaskGroup() as tg:
         streamer = (tg.create_task(stream(), name=f"stop-hold-{d.id}")
                     if v.state.mode == "OFFBOARD" and v.streams_hold_on_stop else None)
@@ -49,9 +49,13 @@ async def stop_action(d) -> None:
                             else v.land(confirm_timeout=timeout))
                 if ok:
                     break
+        except Exception as e:  # raised after the group, as itself (not as an ExceptionGroup)
+            error = e
         finally:
             if streamer is not None:
                 streamer.cancel()
+    if error is not None:
+        raise error
     d.outcome.stop_mode = v.state.mode
     if ok:
         d.transition(Mode.STOPPED, f"{action.upper()} confirmed from HEARTBEAT (mode {v.state.mode})")

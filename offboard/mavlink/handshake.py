@@ -63,58 +63,74 @@ async def enter_offboard(vehicle: MavlinkVehicle, setpoint_fn: Callable[[], Setp
         raise HandshakeError(str(e)) from e
     counts = {"sent": 0}
     current = {"fn": setpoint_fn}
-    stream = asyncio.create_task(_stream(vehicle, lambda: current["fn"](), rate_hz, counts, log))
-    try:
-        for attempt in range(retries):
-            if attempt:
-                pause = backoff * 2 ** (attempt - 1)
-                log.warning("sysid %s: offboard attempt %d/%d failed: %s; retrying in %.1f s",
-                            sysid, attempt, retries, vehicle.last_error, pause)
-                await asyncio.sleep(pause)
-            vehicle.last_error = ""
-            current["fn"] = setpoint_fn
-            sent0 = counts["sent"]
-            await asyncio.sleep(proof_of_life_s)
-            if stream.done():  # setpoint_fn raised something other than SetpointError
-                raise HandshakeError(f"sysid {sysid}: setpoint stream died: {stream.exception()!r}") \
-                    from stream.exception()
-            no_stream = counts["sent"] == sent0
-            if no_stream:
-                log.warning("sysid %s: no setpoint streamed for %.1f s before requesting OFFBOARD/arming",
-                            sysid, proof_of_life_s)
-            if vehicle.state.mode != "OFFBOARD":
-                if not await vehicle.set_mode("OFFBOARD", confirm_timeout=mode_timeout):
-                    log.warning("%s", vehicle.last_error)
-                    continue
-                log.info("sysid %s: OFFBOARD confirmed from HEARTBEAT", sysid)
-            if not vehicle.state.armed:
-                if not await vehicle.arm():
-                    if no_stream and vehicle.state.mode == "OFFBOARD":
-                        vehicle.last_error += " (OFFBOARD without a setpoint stream?)"
-                    log.warning("%s", vehicle.last_error)
-                    continue
-                log.info("sysid %s: armed (HEARTBEAT)", sysid)
-            if climb_to is not None and not vehicle.state.altitude >= climb_to - climb_tolerance:  # NaN: unknown
-                if not await _climb(vehicle, current, climb_to, climb_speed, climb_tolerance, climb_timeout, log):
-                    continue
-            if vehicle.state.mode == "OFFBOARD" and vehicle.state.armed:
-                log.info("sysid %s: flying in OFFBOARD after %d attempt(s), %.1f s", sysid, attempt + 1,
-                         time.monotonic() - t_start)
-                return {"attempts": attempt + 1, "setpoints": counts["sent"],
-                        "seconds": time.monotonic() - t_start}
-            vehicle.last_error = (f"sysid {sysid}: lost OFFBOARD/arming during the handshake "
-                                  f"(mode {vehicle.state.mode}, armed {vehicle.state.armed})")
-        reason = vehicle.last_error
-        await _leave_defined(vehicle, log)
-        raise HandshakeError(f"sysid {sysid}: OFFBOARD not entered after {retries} attempts: {reason}")
-    finally:
-        stream.cancel()
+    died: list[Exception] = []  # setpoint_fn raised something other than SetpointError
+
+    async def stream() -> None:
         try:
-            await stream
-        except asyncio.CancelledError:
-            pass
-        except Exception:  # already reported as HandshakeError above
-            pass
+            await _stream(vehicle, lambda: current["fn"](), rate_hz, counts, log)
+        except Exception as e:
+            died.append(e)
+
+    error: Exception | None = None
+    async with asyncio.TaskGroup() as tg:  # the stream is a child: it ends with this call
+        task = tg.create_task(stream(), name=f"handshake-stream-{sysid}")
+        try:
+            result = await _attempts(vehicle, setpoint_fn, current, counts, died, climb_to, proof_of_life_s,
+                                     retries, backoff, log, climb_speed, climb_tolerance, climb_timeout,
+                                     mode_timeout, t_start)
+        except Exception as e:  # raised after the group, as itself (not as an ExceptionGroup)
+            error = e
+        finally:
+            task.cancel()
+    if error is not None:
+        raise error
+    return result
+
+
+async def _attempts(vehicle, setpoint_fn, current, counts, died, climb_to, proof_of_life_s, retries, backoff,
+                    log, climb_speed, climb_tolerance, climb_timeout, mode_timeout, t_start) -> dict:
+    sysid = vehicle.target_system
+    for attempt in range(retries):
+        if attempt:
+            pause = backoff * 2 ** (attempt - 1)
+            log.warning("sysid %s: offboard attempt %d/%d failed: %s; retrying in %.1f s",
+                        sysid, attempt, retries, vehicle.last_error, pause)
+            await asyncio.sleep(pause)
+        vehicle.last_error = ""
+        current["fn"] = setpoint_fn
+        sent0 = counts["sent"]
+        await asyncio.sleep(proof_of_life_s)
+        if died:
+            raise HandshakeError(f"sysid {sysid}: setpoint stream died: {died[0]!r}") from died[0]
+        no_stream = counts["sent"] == sent0
+        if no_stream:
+            log.warning("sysid %s: no setpoint streamed for %.1f s before requesting OFFBOARD/arming",
+                        sysid, proof_of_life_s)
+        if vehicle.state.mode != "OFFBOARD":
+            if not await vehicle.set_mode("OFFBOARD", confirm_timeout=mode_timeout):
+                log.warning("%s", vehicle.last_error)
+                continue
+            log.info("sysid %s: OFFBOARD confirmed from HEARTBEAT", sysid)
+        if not vehicle.state.armed:
+            if not await vehicle.arm():
+                if no_stream and vehicle.state.mode == "OFFBOARD":
+                    vehicle.last_error += " (OFFBOARD without a setpoint stream?)"
+                log.warning("%s", vehicle.last_error)
+                continue
+            log.info("sysid %s: armed (HEARTBEAT)", sysid)
+        if climb_to is not None and not vehicle.state.altitude >= climb_to - climb_tolerance:  # NaN: unknown
+            if not await _climb(vehicle, current, climb_to, climb_speed, climb_tolerance, climb_timeout, log):
+                continue
+        if vehicle.state.mode == "OFFBOARD" and vehicle.state.armed:
+            log.info("sysid %s: flying in OFFBOARD after %d attempt(s), %.1f s", sysid, attempt + 1,
+                     time.monotonic() - t_start)
+            return {"attempts": attempt + 1, "setpoints": counts["sent"],
+                    "seconds": time.monotonic() - t_start}
+        vehicle.last_error = (f"sysid {sysid}: lost OFFBOARD/arming during the handshake "
+                              f"(mode {vehicle.state.mode}, armed {vehicle.state.armed})")
+    reason = vehicle.last_error
+    await _leave_defined(vehicle, log)
+    raise HandshakeError(f"sysid {sysid}: OFFBOARD not entered after {retries} attempts: {reason}")
 
 
 async def _leave_defined(vehicle: MavlinkVehicle, log: logging.Logger) -> None:
