@@ -2,7 +2,7 @@
 positions and attitudes, as bearing wire datagrams (offboard.bearings.wire).
 
 The geometry, noise, field of view, range and dropout are the shared camera model
-(offboard.bearings.camera_model, also used by the SITL virtual camera); this module adds the
+(offboard.core.camera_model, also used by the SITL virtual camera); this module adds the
 simulator's clock: frames are captured at ``rate_hz`` and released ``latency_s`` after exposure.
 No sockets.
 """
@@ -23,7 +23,7 @@ from offboard.formation import Formation
 
 @dataclass(frozen=True)
 class CameraParams(ModelParams):
-    """The shared camera model's parameters (offboard.bearings.camera_model) plus the
+    """The shared camera model's parameters (offboard.core.camera_model) plus the
     simulator's own: ``enabled`` and ``send_empty`` (send a frame with no bearings when none
     survived). The simulator's default latency is 30 ms."""
 

@@ -18,7 +18,7 @@ Model (docs/simulator.md, "Vehicle model"):
 - The airframe has SIH's linear drag (SIH_KDV / SIH_MASS = 1 /s) relative to the air (wind).
   Drag plus PX4's default velocity gains and the attitude lag give SIH's recorded step responses
   (tests/test_px4_fidelity.py).
-- Optional per-vehicle plant terms (offboard.sim.plants: ``acceleration(t, p, v, u) -> a``) replace
+- Optional per-vehicle plant terms (offboard.core.plants: ``acceleration(t, p, v, u) -> a``) replace
   the nominal "acceleration = thrust acceleration" of an airborne, armed vehicle.
 """
 
@@ -465,7 +465,7 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
 
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
-    """(n, 4) wxyz -> (n, 3, 3) rotation matrices (normalises q; offboard.bearings.attitude.to_dcm)."""
+    """(n, 4) wxyz -> (n, 3, 3) rotation matrices (normalises q; offboard.core.rotation.to_dcm)."""
     q = np.asarray(q, dtype=float)
     return to_dcm(q / np.linalg.norm(q, axis=-1, keepdims=True))
 

@@ -21,7 +21,7 @@ delay: {enabled: true, delay_s_xy: 0.15, delay_s_z: 0.03}
 camera: {rate_hz: 30, noise_deg: 0.5, fov_half_angle_deg: none, range_m: none, dropout: 0,
          latency_s: 0.03, frame: frd}
 wind: {velocity_ned: [0, 0, 0], gust_sigma: 0.0, gust_tau_s: 2.0}
-plant: {model: paper, f: paper, b: cos_plus_identity}  # followers (offboard.sim.plants.build_plant)
+plant: {model: paper, f: paper, b: cos_plus_identity}  # followers (offboard.core.plants.build_plant)
 plants: {3: {model: double_integrator}, 4: none}      # per-vehicle override (any agent)
 params: {COM_OBL_RC_ACT: 5}               # PX4 parameters at start, every vehicle (sim_bridge.params)
 ```

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from offboard.formation_file import load_formation
-from offboard.sim.plants import build_plant
+from offboard.core.plants import build_plant
 from offboard.yamlfile import ConfigError
 from sim_bridge.estimator import DelayLine, DelayParams, EstimateModel, EstimateParams, compose
 from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind, quaternion_to_rotation

@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from offboard.bearings import decode
 from offboard.formation_file import load_formation
-from offboard.geodesy import GeoReference
+from offboard.core.geodesy import GeoReference
 from offboard.ports import PortPlan, find_free_offset
 from sim_bridge.server import SimBridge
 from sim_bridge.world_config import WorldConfig
