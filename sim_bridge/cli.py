@@ -17,7 +17,7 @@ WORLD_HELP = "world YAML (configs/worlds/: spawn, homes, estimate/delay/camera, 
 
 def add_arguments(p: argparse.ArgumentParser, scenario_help: str = WORLD_HELP) -> None:
     p.add_argument("--formation", required=True, help="formation YAML (e.g. configs/formations/cube.yaml)")
-    p.add_argument("--scenario", help=scenario_help)
+    p.add_argument("--world", "--scenario", dest="scenario", metavar="FILE", help=scenario_help)  # --scenario: old spelling
     p.add_argument("--speed", type=float, default=1.0, help="sim time per wall time (default 1.0 = real time)")
     p.add_argument("--port-offset", type=int, default=0, help="added to every PX4 SITL port (default 0)")
     p.add_argument("--no-estimate-error", action="store_true", help="telemetry reports the truth")
