@@ -213,3 +213,17 @@ def test_swarm_generator(tmp_path):
     assert len(paths) == 8 and load_config(paths[4]).vehicle.id == 5
     docs = swarm_documents(CUBE, extra={"limits": {"max_speed": 2.0}})
     assert config_from_dict(docs[0]).limits.max_speed == 2.0
+
+
+def test_template_shows_every_field_with_its_default():
+    """configs/drones/template.yaml lists every field; where it claims a default, it is the dataclass's."""
+    doc = yaml.safe_load((ROOT / "configs" / "drones" / "template.yaml").read_text())
+    for section, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            assert f.name in doc[section], (section, f.name)
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                continue  # vehicle.id, sysid, url: the drone's own
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            want = list(default) if isinstance(default, tuple) else default
+            assert doc[section][f.name] == want, (section, f.name, doc[section][f.name], want)
+    assert doc["on_stop"] == "hold"
