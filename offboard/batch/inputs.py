@@ -27,8 +27,9 @@ TWO_PI = 2.0 * np.pi
 def splitmix64(x: np.ndarray) -> np.ndarray:
     """splitmix64's output function of state ``x`` (uint64 arrays, wrapping arithmetic)."""
     z = np.asarray(x, np.uint64)
-    z = (z ^ (z >> np.uint64(30))) * MIX1
-    z = (z ^ (z >> np.uint64(27))) * MIX2
+    with np.errstate(over="ignore"):
+        z = (z ^ (z >> np.uint64(30))) * MIX1
+        z = (z ^ (z >> np.uint64(27))) * MIX2
     return z ^ (z >> np.uint64(31))
 
 
