@@ -43,7 +43,7 @@ MAX_SENDERS = 1024  # replay state kept for at most this many authenticated send
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if os.uname().sysname == "Linux" else None)
 
 # Rejections made here, before the decoder (counted in ``rejected_frames`` with the decoder's).
-SOURCE_REASONS = ("not_allowed", "unauthenticated", "bad_signature", "replayed")
+SOURCE_REASONS = ("not_allowed", "rate_limited", "unauthenticated", "bad_signature", "replayed")
 
 
 class KeyFileError(ValueError):
@@ -60,6 +60,12 @@ class BearingFeedSecurity:
     (hex, >= 16 bytes, permissions 0600 or stricter); ``require_auth``: reject unauthenticated
     frames (needs ``key_file``); ``replay_window_s``: an authenticated frame's ``t`` must be
     within this of the receive time, and its ``seq`` newer than the last accepted from its sender.
+
+    Flood budget (datagrams/s, token buckets holding half a second): a sender (address and port)
+    that has delivered a valid frame may send ``sender_rate_hz``; all other senders together
+    ``unproven_rate_hz``. Datagrams beyond the budget are dropped before any parsing
+    ("rate_limited"), so a flood costs one receive call per datagram and cannot take the time the
+    real camera's frames need.
     """
 
     bind: str = "127.0.0.1"
@@ -67,6 +73,8 @@ class BearingFeedSecurity:
     key_file: str | None = None
     require_auth: bool = False
     replay_window_s: float = 2.0
+    sender_rate_hz: float = 300.0
+    unproven_rate_hz: float = 600.0
 
     def __post_init__(self):
         def bad(field: str, why: str):
@@ -93,15 +101,17 @@ class BearingFeedSecurity:
             bad("require_auth", f"must be true or false, got {self.require_auth!r}")
         if self.require_auth and self.key_file is None:
             bad("require_auth", "needs bearings.key_file (the drone's HMAC key)")
-        w = self.replay_window_s
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w > 0):
-            bad("replay_window_s", f"must be a number > 0 (s), got {w!r}")
+        for name in ("replay_window_s", "sender_rate_hz", "unproven_rate_hz"):
+            w = getattr(self, name)
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w > 0):
+                bad(name, f"must be a number > 0, got {w!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "BearingFeedSecurity":
         """From the YAML keys (``bind``, ``allowed_senders``, ``key_file``, ``require_auth``,
         ``replay_window_s``); an unknown key is an error naming it."""
-        known = {"bind", "allowed_senders", "key_file", "require_auth", "replay_window_s"}
+        known = {"bind", "allowed_senders", "key_file", "require_auth", "replay_window_s", "sender_rate_hz",
+                 "unproven_rate_hz"}
         for k in d:
             if k not in known:
                 raise ValueError(f"bearings.{k}: unknown key (expected one of {sorted(known)})")
@@ -203,6 +213,41 @@ class _Allowed:
         return any(a in n for n in self.nets)
 
 
+class _Budget:
+    """Token buckets (datagrams/s, holding ``burst_s`` seconds): one per proven sender, one
+    shared by all others. ``proven`` is bounded (least recently seen evicted)."""
+
+    def __init__(self, rate: float, unproven_rate: float, burst_s: float = 0.5):
+        self.rate, self.burst = rate, max(1.0, rate * burst_s)
+        self.shared = [max(1.0, unproven_rate * burst_s), None]  # [tokens, last time]
+        self.shared_rate, self.shared_burst = unproven_rate, self.shared[0]
+        self.proven: OrderedDict = OrderedDict()
+
+    @staticmethod
+    def _take(b: list, rate: float, burst: float, now: float) -> bool:
+        tokens = burst if b[1] is None else min(burst, b[0] + (now - b[1]) * rate)
+        b[1] = now
+        if tokens < 1.0:
+            b[0] = tokens
+            return False
+        b[0] = tokens - 1.0
+        return True
+
+    def allow(self, sender, now: float) -> bool:
+        b = self.proven.get(sender)
+        if b is not None:
+            return self._take(b, self.rate, self.burst, now)
+        return self._take(self.shared, self.shared_rate, self.shared_burst, now)
+
+    def prove(self, sender, now: float) -> None:
+        if sender in self.proven:
+            self.proven.move_to_end(sender)
+            return
+        self.proven[sender] = [self.burst, now]
+        if len(self.proven) > MAX_SENDERS:
+            self.proven.popitem(last=False)
+
+
 class UdpBearingSource:
     """Wire-format datagrams (docs/bearings.md) on ``bind_host:port`` (``bind_host`` None:
     ``security.bind``, loopback by default; port 0: any free port, read ``port`` after ``start``).
@@ -230,6 +275,7 @@ class UdpBearingSource:
         self.max_age_s, self.max_future_s, self.unit_tol = max_age_s, max_future_s, unit_tol
         self._key = self.security.load_key()  # KeyFileError (naming the file) here, at construction
         self._allowed = _Allowed(self.security.allowed_senders)
+        self._budget = _Budget(self.security.sender_rate_hz, self.security.unproven_rate_hz)
         self._last_seq: OrderedDict = OrderedDict()  # sender host -> last accepted seq
         self.clock = clock
         self.stats: Counter = Counter()
@@ -330,6 +376,10 @@ class UdpBearingSource:
         self.stats["datagrams"] += 1
         if addr[0] not in self._allowed:
             return self._reject("not_allowed", addr, "sender is not in bearings.allowed_senders")
+        sender = addr[:2]
+        if not self._budget.allow(sender, now):
+            self.rejected_frames["rate_limited"] += 1  # no last_error: the cheapest path, taken by floods
+            return
         signed = data[:4] == AUTH_MAGIC
         if signed:
             if self._key is None:
@@ -366,6 +416,7 @@ class UdpBearingSource:
             self.last_error = f"{addr[0]}:{addr[1]}: vehicle {wf.vehicle}: {wf.rejected[0]}"
             if not wf.measurements:
                 return  # nothing valid in it: it never reaches the queue
+        self._budget.prove(sender, now)
         self.stats["frames"] += 1
         self.stats["measurements"] += len(wf.measurements)
         assert self._queue is not None
