@@ -15,6 +15,7 @@ SUBCOMMANDS = {
     "plot": ("offboard.plot", "plot flight logs"),
     "demo": ("offboard.demo.cli", "fly a formation in the built-in simulator, one daemon per drone"),
     "camera": ("offboard.bearings.virtual_camera", "SITL virtual camera: bearings from GCS telemetry"),
+    "sweep": ("offboard.sweep.cli", "sweep laws, gains, camera, disturbances, formations (local or Dask)"),
 }
 
 
