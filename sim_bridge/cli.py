@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser, scenario_help: str = WORLD_HELP) -
     p.add_argument("--homes", metavar="N,E;N,E;...",
                    help="vehicles on the ground at these points (metres north, east of the world origin; "
                         "one per agent in formation order), each home under it; overrides the spawn of "
-                        "--scenario. Write --homes=... when the first value is negative")
+                        "--world. Write --homes=... when the first value is negative")
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
     p.add_argument("--physics-hz", type=float, default=250.0, help="fixed physics step rate (default 250)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the estimate/camera noise")
@@ -108,7 +108,7 @@ async def _main(args, load_world=None) -> int:
 
 
 def run(args, load_world=None) -> int:
-    """``load_world(path, formation) -> WorldConfig`` reads ``--scenario`` (default: world files only)."""
+    """``load_world(path, formation) -> WorldConfig`` reads ``--world`` (default: world files only)."""
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if not (args.speed > 0):

@@ -33,12 +33,11 @@ side (offboard/sim/world_adapter.py, used by ``offboard sim``).
 from __future__ import annotations
 
 import math
-from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
 
-from offboard.core.configfile import ConfigError, LocatedYaml
+from offboard.core.configfile import ConfigError, LocatedYaml, build
 from offboard.core.layout import shape_ned, spawn_layout
 from offboard.core.plants import build_plant
 from offboard.core.rotation import enu_to_ned
@@ -78,36 +77,19 @@ def _vec3(y: LocatedYaml, fld: str, raw) -> np.ndarray:
     return np.array(raw, dtype=float)
 
 
-def _params(y: LocatedYaml, fld: str, raw, cls, base):
-    """A frozen params dataclass from a mapping of its fields (``none`` allowed where the default is)."""
-    raw = _mapping(y, fld, raw, {f.name for f in fields(cls)})
-    values = {}
-    for f in fields(cls):
-        if f.name not in raw:
-            continue
-        x = raw[f.name]
-        default = getattr(base, f.name)
-        if isinstance(x, str) and x.lower() == "none":
-            x = None
-        if isinstance(default, bool):
-            if not isinstance(x, bool):
-                raise y.error(f"{fld}.{f.name}", f"must be true or false, got {x!r}")
-        elif isinstance(default, str):
-            if not isinstance(x, str):
-                raise y.error(f"{fld}.{f.name}", f"must be a string, got {x!r}")
-        elif isinstance(default, tuple):
-            x = tuple(_vec3(y, f"{fld}.{f.name}", x))
-        elif x is None:
-            if default is not None and "None" not in str(f.type):
-                raise y.error(f"{fld}.{f.name}", "must be a number, got none")
-        elif not _is_num(x):
-            raise y.error(f"{fld}.{f.name}", f"must be a finite number, got {x!r}")
-        values[f.name] = x
+def _params(y: LocatedYaml, fld: str, raw, cls):
+    """A frozen params dataclass from a mapping of its fields (configfile.build: types from the
+    annotations; ``none`` written for null where the field may be None); the dataclass's own
+    checks (``__post_init__``) are reported at the field they name."""
+    if isinstance(raw, dict):
+        raw = {k: None if isinstance(v, str) and v.lower() == "none" else v for k, v in raw.items()}
     try:
-        return replace(base, **values)
+        return build(cls, raw, y, fld)
     except (ValueError, TypeError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
         msg = str(exc)
-        name = next((k for k in values if k in msg), None)
+        name = next((k for k in (raw or {}) if k in msg), None)
         raise y.error(f"{fld}.{name}" if name else fld, msg.split(": ", 1)[-1]) from None
 
 
@@ -142,7 +124,7 @@ def load_world(path: str | Path, formation: Formation) -> WorldConfig:
         raise ConfigError(f"{y.path}: must be a YAML mapping")
     marker = next((k for k in PAPER_SCENARIO_KEYS if k in data), None)
     if marker is not None:
-        raise y.error(marker, "a paper scenario file, not a world file: run it with `offboard sim --scenario`")
+        raise y.error(marker, "a paper scenario file, not a world file: run it with `offboard sim --world`")
     data = _mapping(y, "", data, TOP_KEYS) if data else {}
     ids = tuple(formation.ids)
     seed = data.get("seed")
@@ -218,11 +200,11 @@ def load_world(path: str | Path, formation: Formation) -> WorldConfig:
                 raise y.error(f"spawn.yaw_deg.{a}", f"must be a number, got {v!r}")
         yaw = tuple(math.radians(yd.get(a, 0.0)) for a in ids)
     # parameter blocks
-    limits = _params(y, "limits", data.get("limits"), VehicleLimits, VehicleLimits())
-    estimate = _params(y, "estimate", data.get("estimate"), EstimateParams, EstimateParams())
-    delay = _params(y, "delay", data.get("delay"), DelayParams, DelayParams())
-    camera = _params(y, "camera", data.get("camera"), CameraParams, CameraParams())
-    wind = _params(y, "wind", data.get("wind"), WindParams, WindParams())
+    limits = _params(y, "limits", data.get("limits"), VehicleLimits)
+    estimate = _params(y, "estimate", data.get("estimate"), EstimateParams)
+    delay = _params(y, "delay", data.get("delay"), DelayParams)
+    camera = _params(y, "camera", data.get("camera"), CameraParams)
+    wind = _params(y, "wind", data.get("wind"), WindParams)
     # plants: followers get `plant`, `plants` overrides per agent
 
     def check_3d(plant, fld: str) -> None:
