@@ -16,9 +16,10 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from offboard.bearings import decode
-from offboard.formation_file import load_formation
 from offboard.core.geodesy import GeoReference
-from offboard.ports import PortPlan, find_free_offset
+from offboard.core.ports import PortPlan
+from offboard.formation_file import load_formation
+from offboard.ports import find_free_offset
 from sim_bridge.server import SimBridge
 from sim_bridge.world_config import WorldConfig
 from sim_bridge.world_loader import load_world
