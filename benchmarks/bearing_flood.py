@@ -297,6 +297,21 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
     duration = 25.0 + settle + 2 * window + 30.0
     procs, stats = [], []
     async with SimBridge(f, world, plan, physics_hz=PHYSICS_HZ, seed=seed) as sim:
+        # count the real camera's datagrams to the follower where the simulator sends them
+        real_log = [(time.time(), 0)]  # (UNIX time, cumulative datagrams), appended on change
+        camera_due = sim.parts.camera_due
+
+        def counted(t, t_wall):
+            due = camera_due(t, t_wall)
+            m = sum(1 for k, _ in due if k == FOLLOWER)
+            if m:
+                real_log.append((time.time(), real_log[-1][1] + m))
+            return due
+        sim.parts.camera_due = counted
+
+        def real_sent(t: float) -> int:
+            return next((c for tt, c in reversed(real_log) if tt <= t), 0)
+
         try:
             for k, doc in enumerate(docs):
                 dp, sp = tmp / f"drone{k}.json", tmp / f"stats{k}.json"
@@ -337,7 +352,9 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
                 s1 = fs.read()
                 wall = s1["t"] - s0["t"]
                 st = _delta(s0["stats"], s1["stats"])
-                return {"wall_s": wall, "cpu_s": s1["cpu_s"] - s0["cpu_s"], "rss_before_mb": s0["rss_mb"],
+                sent_real = real_sent(s1["t"]) - real_sent(s0["t"])
+                return {"real_sent": sent_real,
+                        "real_displaced": sent_real - st.get("frames", 0),"wall_s": wall, "cpu_s": s1["cpu_s"] - s0["cpu_s"], "rss_before_mb": s0["rss_mb"],
                         "rss_after_mb": s1["rss_mb"], "max_rss_mb": s1["max_rss_mb"],
                         "datagrams": st.get("datagrams", 0), "datagrams_per_s": st.get("datagrams", 0) / wall,
                         "real_frames": st.get("frames", 0), "real_frames_per_s": st.get("frames", 0) / wall,
@@ -394,8 +411,9 @@ def report(out: dict) -> str:
             f"{r} {f['rejected_frames'].get(r, 0)}/{ef[r]}" for r in sorted(set(ef) | set(f["rejected_frames"]))),
         f"rejected bearings by reason (counted / sent): " + ", ".join(
             f"{r} {f['rejected_bearings'].get(r, 0)}/{eb[r]}" for r in sorted(set(eb) | set(f["rejected_bearings"]))),
-        f"real frames accepted: calm {c['real_frames']} ({c['real_frames_per_s']:.1f}/s), flood {f['real_frames']} "
-        f"({f['real_frames_per_s']:.1f}/s); displaced during the flood: {f['displaced']}; calm: {c['displaced']}",
+        f"real frames sent / accepted (displaced): calm {c['real_sent']} / {c['real_frames']} ({c['real_displaced']}), "
+        f"flood {f['real_sent']} / {f['real_frames']} ({f['real_displaced']}); at the feed during the flood: "
+        f"{f['displaced']}; calm: {c['displaced']}",
         f"follower motion (distance from the window's median position): calm rms {c['motion']['rms_m']:.3f} m, "
         f"max {c['motion']['max_m']:.3f} m; flood rms {f['motion']['rms_m']:.3f} m, max {f['motion']['max_m']:.3f} m; "
         f"median shift {out['median_shift_m']:.3f} m",

@@ -189,3 +189,42 @@ async def test_the_documented_sender_reaches_an_authenticated_feed(tmp_path):
         await settle(src, 3)
         got = frames_queued(src)
         assert src.rejected_total == 0 and len(got) == 3 and [m.neighbour for m in got[0]] == [2, 4]
+
+
+def test_flood_budget_keeps_a_proven_sender_whole_and_counts_every_datagram():
+    """A flood at 100x the camera rate from one sender (timestamps simulated, no clock): the real
+    camera, proven by its first valid frame, keeps every frame; every flood datagram is counted once,
+    either by its validation reason or as rate_limited (dropped before parsing)."""
+    src = UdpBearingSource(port=0, observer_id=1, neighbours=[2, 3], max_age_s=0.5, max_future_s=0.05)
+    queued = []
+    src._queue = type("Q", (), {"put": lambda self, f: queued.append(f)})()
+    cam, flood = ("127.0.0.1", 40000), ("127.0.0.1", 40001)
+    t0 = 1000.0
+    src.datagram(frame(t0, ids=(2, 3)), cam, t0)  # the camera's first frame proves it
+    bad = [b"{", frame(t0, vehicle=4), encode(1, t0, "ned", [2], [[2.0, 0.0, 0.0]])]  # bad_json, wrong_observer, non_unit
+    n_flood, n_real = 0, 0
+    for i in range(30000):  # 10 s at 3000/s
+        now = t0 + i / 3000.0
+        src.datagram(bad[i % 3].replace(b'"t":1000.0', f'"t":{now}'.encode()), flood, now)
+        n_flood += 1
+        if i % 100 == 0:
+            src.datagram(frame(now, ids=(2, 3)), cam, now)
+            n_real += 1
+    assert len(queued) == n_real + 1  # no real frame displaced
+    assert src.stats["datagrams"] == n_flood + n_real + 1
+    assert src.stats["frames"] + src.stats["emptied"] + sum(src.rejected_frames.values()) == src.stats["datagrams"]
+    limited = src.rejected_frames["rate_limited"]
+    checked = n_flood - limited
+    assert abs(checked - (300 + 600 * 10)) <= 2, checked  # burst + 600/s shared by unproven senders
+    assert src.rejected_frames["bad_json"] + src.rejected_frames["wrong_observer"] + src.rejected_bearings["non_unit"] == checked
+
+
+def test_for_drone_builds_the_feed_of_a_drone_config():
+    from offboard.config import config_from_dict, swarm_documents
+
+    doc = swarm_documents(ROOT / "configs" / "drones" / "px4-sitl" / "square.yaml", port_offset=7)[2]
+    cfg = config_from_dict(doc)
+    src = UdpBearingSource.for_drone(cfg)
+    assert src.observer_id == cfg.vehicle.id and src.neighbours == tuple(cfg.neighbours)
+    assert (src.max_age_s, src.max_future_s) == (cfg.bearings.max_age_s, cfg.bearings.max_future_s)
+    assert src.port == cfg.bearings.port and src.bind_host == cfg.bearings.host

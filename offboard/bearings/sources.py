@@ -38,6 +38,7 @@ _CLOSED = object()
 AUTH_MAGIC = b"BHS1"  # authenticated datagram: AUTH_MAGIC + HMAC-SHA256(key, payload) (32 bytes) + payload
 AUTH_TAG = 32
 DRAIN_BATCH = 256  # datagrams read per wake-up at most: other tasks run between batches
+DRAIN_INTERVAL_S = 0.005  # after a wake-up the reader rests this long: a flood costs <= 200 wake-ups/s
 RCVBUF = 1 << 21  # ask the kernel for a 2 MiB receive buffer (capped at net.core.rmem_max)
 MAX_SENDERS = 1024  # replay state kept for at most this many authenticated senders
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if os.uname().sysname == "Linux" else None)
@@ -257,7 +258,9 @@ class UdpBearingSource:
     future stamps against the receive time (use the book's limits); None skips a check (the book
     still makes it). ``security``: allow-list, key, replay window (``BearingFeedSecurity``).
 
-    Counters: ``stats`` (datagrams, frames, measurements, overflow, socket_errors, kernel_drops),
+    Counters: ``stats`` (datagrams, frames and measurements queued, emptied: frames whose every
+    bearing was rejected, overflow, socket_errors, kernel_drops; every datagram is one of frames,
+    emptied or a ``rejected_frames`` entry),
     ``rejected_frames`` (reason -> datagrams: ``SOURCE_REASONS`` + ``bearing_wire.FRAME_REASONS``),
     ``rejected_bearings`` (reason -> bearings: ``bearing_wire.BEARING_REASONS``).
     ``last_error``: one line naming the sender, the field and the reason.
@@ -286,6 +289,7 @@ class UdpBearingSource:
         self._queue: FrameQueue | None = None
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._rest: asyncio.TimerHandle | None = None
         self._kernel_drops = 0
 
     @classmethod
@@ -328,10 +332,24 @@ class UdpBearingSource:
             raise
         self._sock = sock
         self._loop = asyncio.get_running_loop()
-        self._loop.add_reader(sock.fileno(), self._drain)
+        self._rearm()
+
+    def _rearm(self) -> None:
+        if self._sock is not None:
+            self._loop.add_reader(self._sock.fileno(), self._readable)
+
+    def _readable(self) -> None:
+        """Drain, then rest DRAIN_INTERVAL_S before listening again. A wake-up of the event loop
+        costs more than reading and rejecting a datagram, so a flood arriving one datagram at a
+        time is read in batches; a lone camera frame is still read as soon as it arrives."""
+        self._loop.remove_reader(self._sock.fileno())
+        self._drain()
+        self._rest = self._loop.call_later(DRAIN_INTERVAL_S, self._rearm)
 
     async def close(self) -> None:
         if self._sock is not None:
+            if self._rest is not None:
+                self._rest.cancel()
             self._loop.remove_reader(self._sock.fileno())
             self._sock.close()
             self._sock = None
@@ -351,7 +369,7 @@ class UdpBearingSource:
         return self._queue.__aiter__()
 
     def _drain(self) -> None:
-        """Read up to DRAIN_BATCH datagrams (the loop calls again while more are waiting)."""
+        """Read up to DRAIN_BATCH datagrams (the next wake-up reads the rest)."""
         sock = self._sock
         for _ in range(DRAIN_BATCH):
             try:
@@ -415,7 +433,8 @@ class UdpBearingSource:
         if wf.rejected:
             self.last_error = f"{addr[0]}:{addr[1]}: vehicle {wf.vehicle}: {wf.rejected[0]}"
             if not wf.measurements:
-                return  # nothing valid in it: it never reaches the queue
+                self.stats["emptied"] += 1  # nothing valid in it: it never reaches the queue
+                return
         self._budget.prove(sender, now)
         self.stats["frames"] += 1
         self.stats["measurements"] += len(wf.measurements)
