@@ -165,3 +165,24 @@ def test_progress_and_status_line_off_a_terminal():
         st.show(["t = 1.0 s", "  follower 3  err 0.1"], plain="t=1.0 3:e0.10")
         st.message("all converged")
     assert s.getvalue().splitlines() == ["t=1.0 3:e0.10", "all converged"]
+
+
+BATCH = SMALL.replace("batch_size: 4", "batch_size: 4\nengine: batch").replace("  dropout: 0.5\n", "").replace(
+    "  fov_half_angle_deg: [null, 60]\n", "")
+
+
+def test_batch_engine_equals_numpy_without_noise(tmp_path):
+    pytest.importorskip("numba")
+    spec = load_spec(write(tmp_path, BATCH.replace("noise_deg: [0, 2]", "noise_deg: 0")))
+    numpy_spec = load_spec(write(tmp_path, BATCH.replace("engine: batch", "engine: numpy").replace(
+        "noise_deg: [0, 2]", "noise_deg: 0"), "numpy.yaml"))
+    compiled, plain = run_sweep(spec, workers=1, progress=False), run_sweep(numpy_spec, workers=1, progress=False)
+    for col in ("steady_bearing_error", "final_bearing_error", "min_separation", "peak_u"):
+        np.testing.assert_allclose(compiled.column(col).to_pylist(), plain.column(col).to_pylist(), rtol=1e-7, atol=1e-9)
+    assert compiled.column("success").to_pylist() == plain.column("success").to_pylist()
+
+
+def test_batch_engine_rejects_what_it_does_not_model(tmp_path):
+    path = write(tmp_path, BATCH.replace("  leader_speed: 0.5", "  leader_speed: 0.5\n  dropout: [0, 0.5]"))
+    with pytest.raises(ConfigError, match=r"spec.yaml:13: parameters.dropout: engine batch models bearing noise only"):
+        load_spec(path)

@@ -15,6 +15,7 @@ def add_arguments(p) -> None:
                    help="Dask scheduler address (tcp://host:8786): run the tasks on that cluster")
     p.add_argument("--workers", type=int, default=None, help="local processes (default: CPU count; 1: in this process)")
     p.add_argument("--no-plots", action="store_true", help="write the Parquet table only")
+    p.add_argument("--replot", action="store_true", help="redraw the figures and summary from OUT/runs.parquet")
     p.add_argument("--dry-run", action="store_true", help="validate the spec, print the runs and tasks, run nothing")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -40,6 +41,14 @@ def run(args) -> int:
             print(f"  {describe(t)}")
         return 0
     out = Path(args.out) if args.out else Path("sweeps") / spec.name
+    if args.replot:
+        from .report import FILE, read_table
+        if not (out / FILE).is_file():
+            print(f"offboard sweep: --replot: no {out / FILE}", file=sys.stderr)
+            return 2
+        for p in write_report(read_table(out / FILE), spec, out)[1:]:
+            print(f"wrote {p}")
+        return 0
     table = run_sweep(spec, scheduler=args.scheduler, workers=args.workers, progress=not args.quiet)
     paths = [write_table(table, out)] if args.no_plots else write_report(table, spec, out)
     for p in paths:

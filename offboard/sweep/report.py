@@ -38,12 +38,12 @@ def _col(table: pa.Table, name: str) -> np.ndarray:
     return np.asarray(table.column(name).to_pylist())
 
 
-def _baseline_mask(table: pa.Table, spec: SweepSpec, x: str) -> np.ndarray:
-    """Rows where every swept parameter other than ``x`` has its first listed value."""
+def _baseline_mask(table: pa.Table, spec: SweepSpec, *free: str) -> np.ndarray:
+    """Rows where every swept parameter other than ``free`` has its first listed value."""
     keep = np.ones(table.num_rows, bool)
     fill = {"fov_half_angle_deg": 180.0, "range_m": np.inf, "camera_rate_hz": 1.0 / spec.sim.tc}
     for a in spec.parameters:
-        if a.name == x or not a.swept or a.range is not None or not PARAMETERS[a.name].numeric:
+        if a.name in free or not a.swept or a.range is not None or not PARAMETERS[a.name].numeric:
             continue
         v0 = fill.get(a.name) if a.values[0] is None else float(a.values[0])
         keep &= _col(table, a.name) == v0
@@ -119,7 +119,8 @@ def plot_parameter(table: pa.Table, spec: SweepSpec, x: str, path: Path) -> Path
 
 
 def plot_heatmap(table: pa.Table, spec: SweepSpec, x: str, y: str, path: Path) -> Path:
-    """Success rate over two grid parameters (the rest pooled), one panel per law and formation."""
+    """Success rate over two grid parameters (the others at their first value), one panel per law
+    and formation."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -127,10 +128,12 @@ def plot_heatmap(table: pa.Table, spec: SweepSpec, x: str, y: str, path: Path) -
     xs, ys = _col(table, x).astype(float), _col(table, y).astype(float)
     law, form, ok = _col(table, "law"), _col(table, "formation"), _col(table, "success").astype(bool)
     keys = list(dict.fromkeys(zip(law.tolist(), form.tolist())))
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.6), squeeze=False)
+    base = _baseline_mask(table, spec, x, y)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys) + 1.0, 3.8), squeeze=False,
+                             layout="constrained")
     xv, yv = np.unique(xs), np.unique(ys)
     for ax, key in zip(axes[0], keys):
-        sel = (law == key[0]) & (form == key[1])
+        sel = base & (law == key[0]) & (form == key[1])
         grid = np.full((yv.size, xv.size), np.nan)
         for i, b in enumerate(yv):
             for j, a in enumerate(xv):
@@ -149,6 +152,7 @@ def plot_heatmap(table: pa.Table, spec: SweepSpec, x: str, y: str, path: Path) -
         ax.set_ylabel(LABELS.get(y, y), fontsize=8)
         ax.set_title(f"{key[0]}, {key[1]}: success %", fontsize=9)
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
+    fig.suptitle(f"{spec.name}: success % (other parameters at their first value)", fontsize=9)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

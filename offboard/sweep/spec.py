@@ -396,10 +396,29 @@ def load_spec(path: str | Path) -> SweepSpec:
     _check_steps(y, sim)
     if metrics.steady_window > sim.duration:
         raise y.error("metrics.steady_window", f"must not exceed sim.duration ({sim.duration:g}), got {metrics.steady_window:g}")
+    if engine == "batch":
+        _check_batch(y, raw_p, laws, params)
     desc = data.get("description", "")
     text = Path(path).read_text()
     return SweepSpec(name, seed, mode, samples, starts, engine, batch_size, tuple(formations), laws, params,
                      dict(plant), start, sim, metrics, str(desc).strip(), str(path), text)
+
+
+def _check_batch(y: LocatedYaml, raw_p: dict, laws: dict, params: tuple) -> None:
+    """engine: batch models noise only, for the two paper laws (offboard/sweep/engines.py)."""
+    from .engines import BATCH_LAWS, BATCH_UNSUPPORTED, batch_available
+
+    why = batch_available()
+    if why is not None:
+        raise y.error("engine", f"batch needs offboard.batch, which does not import ({why})")
+    for law in laws:
+        if law not in BATCH_LAWS:
+            raise y.error(f"laws.{law}", f"not compiled in engine batch (it has {', '.join(BATCH_LAWS)}); "
+                                         "use engine: numpy")
+    for a in params:
+        if a.name in BATCH_UNSUPPORTED and (a.range is not None or set(a.values) != {BATCH_UNSUPPORTED[a.name]}):
+            raise y.error(f"parameters.{a.name}", f"engine batch models bearing noise only; {a.name} needs "
+                                                   "engine: numpy")
 
 
 def _gain_examples(axes):
@@ -455,9 +474,11 @@ def expand(spec: SweepSpec) -> list[RunPoint]:
     return runs
 
 
-def group_key(r: RunPoint) -> str:
-    """Runs with the same key can share one simulate() call (one controller, one plant)."""
-    shared = {k: v for k, v in r.params.items() if k not in PER_RUN}
+def group_key(r: RunPoint, engine: str = "numpy") -> str:
+    """Runs with the same key can share one simulate() call (one controller, one plant; with the
+    batch engine also one noise level)."""
+    per_run = PER_RUN if engine == "numpy" else tuple(k for k in PER_RUN if k != "noise_deg")
+    shared = {k: v for k, v in r.params.items() if k not in per_run}
     return json.dumps([r.formation, r.law, r.gains, shared], sort_keys=True)
 
 

@@ -50,7 +50,7 @@ def make_tasks(spec: SweepSpec, runs: list[RunPoint] | None = None) -> list[Task
     runs = expand(spec) if runs is None else runs
     groups: dict[str, list[RunPoint]] = {}
     for r in runs:
-        groups.setdefault(group_key(r), []).append(r)
+        groups.setdefault(group_key(r, spec.engine), []).append(r)
     tasks = []
     for members in groups.values():
         for a in range(0, len(members), spec.batch_size):
