@@ -98,8 +98,8 @@ class SimBridge:
             for p in self.params:
                 p.set_local(name, value)
         self.vehicles = [Commander(k, self.fleet, self.params[k], self.parts.home_ned[k], self.deadlines,
-                                    self._apply_setpoint, airborne=bool(self.parts.airborne[k]), t=0.0,
-                                    on_leave_offboard=self._leave_offboard)
+                                   self._apply_setpoint, airborne=bool(self.parts.airborne[k]), t=0.0,
+                                   on_leave_offboard=self._leave_offboard)
                          for k in range(self.n)]
         for k, v in enumerate(self.vehicles):
             v._home_amsl = float(self.parts.home_lla[k, 2])
