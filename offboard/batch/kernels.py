@@ -36,6 +36,9 @@ K1, K2, KCROSS, ADTAU, VMAX, AMAX, ARGLIM, HMAX, R, M1, M2, M3, M4, FILTERED, PR
 # bearing_pd gains vector (AMAX shared)
 KP, KD, GDTAU = 0, 1, 2
 N_GAINS = 16
+# LLVM may contract a*b+c into one FMA, use reciprocals and reorder sums (last-ulp changes, well
+# inside the 1e-9 of the test); no 'nnan'/'ninf': the NaN and inf checks below must stay.
+FAST = {"contract", "arcp", "reassoc", "nsz"}
 
 ARG_MARGIN = 0.5
 MAX_SUBSTEPS = 2000
@@ -46,20 +49,20 @@ _MIX2 = np.uint64(0x94D049BB133111EB)
 _TWO_PI = 2.0 * np.pi
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=FAST)
 def _splitmix(z):
     z = (z ^ (z >> np.uint64(30))) * _MIX1
     z = (z ^ (z >> np.uint64(27))) * _MIX2
     return z ^ (z >> np.uint64(31))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=FAST)
 def _uniform(key, counter):
     h = _splitmix(key + (counter + np.uint64(1)) * _GAMMA)
     return (np.float64(h >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _hashed_normals(key, run, step, m_total, m, d):
     """Standard normals (z0, z1, z2) of edge m (inputs.hashed_normals' twin; z2 = 0 in 2D).
     Scalars in and out: an array argument costs two atomic reference counts per call."""
@@ -75,15 +78,26 @@ def _hashed_normals(key, run, step, m_total, m, d):
     return z0, z1, z2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=FAST)
+def _sinh(x):
+    """sinh to within a few ulp, about twice as fast as libm's: a Taylor polynomial below 0.1
+    (truncation x^11 / 11! < 1e-18 relative), (e^x - e^-x) / 2 above (relative error <= 10 eps)."""
+    if abs(x) < 0.1:
+        x2 = x * x
+        return x * (1.0 + x2 / 6.0 * (1.0 + x2 / 20.0 * (1.0 + x2 / 42.0 * (1.0 + x2 / 72.0))))
+    e = math.exp(x)
+    return 0.5 * (e - 1.0 / e)
+
+
+@njit(cache=True, inline="always", fastmath=FAST)
 def _sinh_limited(x, c):
     if c <= 0.0:
-        return math.sinh(x)
+        return _sinh(x)
     xc = min(max(x, -c), c)
-    return math.sinh(xc) + math.cosh(c) * (x - xc)
+    return _sinh(xc) + math.cosh(c) * (x - xc)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _saturation(sumsq, finite, limit):
     """saturate_norm of one row from its squared norm and finiteness: the factor to multiply the
     row by, and whether to zero it instead (non-finite rows). limit <= 0: no limit."""
@@ -97,7 +111,7 @@ def _saturation(sumsq, finite, limit):
     return 1.0, False
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _observer(vh, E, v, uo, gains):
     """One control interval of the sinh NDO for all elements of one run (rows (nf, d)), in place."""
     r, m1, m2, m3, m4 = gains[R], gains[M1], gains[M2], gains[M3], gains[M4]
@@ -180,7 +194,7 @@ def _observer(vh, E, v, uo, gains):
                 E[q, a] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _min_distance(p, labels, order, cur, G, bad, best):
     """Per-group min over agent pairs of |p_i - p_j| (``cur`` (G,) updated, NaN runs keep theirs).
 
@@ -232,7 +246,7 @@ def _min_distance(p, labels, order, cur, G, bad, best):
             cur[g] = best[g]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _run(b, k0, k1, n_ctrl, n_sub, Tc, dt, log_every,
          lidx, fidx, obs, ei, nb, gs, labels, flabels, G,
          pl0, lv, lw,
@@ -505,5 +519,5 @@ def _advance_py(k0, k1, n_ctrl, n_sub, Tc, dt, log_every,
              peak, mind, P, V, U)
 
 
-advance_serial = njit(cache=True)(_advance_py)
-advance_parallel = njit(cache=True, parallel=True)(_advance_py)
+advance_serial = njit(cache=True, fastmath=FAST)(_advance_py)
+advance_parallel = njit(cache=True, parallel=True, fastmath=FAST)(_advance_py)
