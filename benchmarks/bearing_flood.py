@@ -358,6 +358,7 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
                         "rss_after_mb": s1["rss_mb"], "max_rss_mb": s1["max_rss_mb"],
                         "datagrams": st.get("datagrams", 0), "datagrams_per_s": st.get("datagrams", 0) / wall,
                         "real_frames": st.get("frames", 0), "real_frames_per_s": st.get("frames", 0) / wall,
+                        "emptied": st.get("emptied", 0),
                         "book_accepted": s1["book_accepted"] - s0["book_accepted"],
                         "displaced": {"kernel_drops": st.get("kernel_drops", 0), "overflow": st.get("overflow", 0),
                                       "book_dropped": _delta(s0["book_dropped"], s1["book_dropped"])},

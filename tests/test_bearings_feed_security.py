@@ -228,3 +228,42 @@ def test_for_drone_builds_the_feed_of_a_drone_config():
     assert src.observer_id == cfg.vehicle.id and src.neighbours == tuple(cfg.neighbours)
     assert (src.max_age_s, src.max_future_s) == (cfg.bearings.max_age_s, cfg.bearings.max_future_s)
     assert src.port == cfg.bearings.port and src.bind_host == cfg.bearings.host
+
+
+async def test_a_proven_camera_gets_a_lane_a_flood_cannot_fill():
+    """While the daemon does not read (a starved process), a flood from another socket fills the
+    feed's buffer until the kernel drops; the proven camera's frames wait in their own lane."""
+    async with UdpBearingSource(port=0, observer_id=1) as src:
+        cam, flood = sender(), sender()
+        dst = ("127.0.0.1", src.port)
+        cam.sendto(frame(), dst)
+        await settle(src, 1)
+        assert src.stats["lanes"] == 1
+        loop = asyncio.get_running_loop()
+        lane = next(iter(src._lanes.values()))
+        loop.remove_reader(lane.fileno())  # nobody reads for a while
+        if src._rest is not None:
+            src._rest.cancel()
+        loop.remove_reader(src._sock.fileno())
+        junk = b"{\"type\":\"bearings\",\"v\":1,\"vehicle\":1,\"t\":0,\"frame\":\"enu\",\"bearings\":[" + b" " * 900 + b"]}"
+        flood.setblocking(False)
+        sent = 0
+        for _ in range(20000):  # ~20 MB: far beyond the 4 MiB receive buffer
+            try:
+                flood.sendto(junk, dst)
+                sent += 1
+            except BlockingIOError:
+                await asyncio.sleep(0)
+        for _ in range(10):
+            cam.sendto(frame(), dst)
+        src._drain(src._sock)
+        while src._sock is not None and src.stats["datagrams"] < 1 + sent:
+            before = src.stats["datagrams"]
+            src._drain(src._sock)
+            if src.stats["datagrams"] == before:
+                break
+        src._drain(lane)
+        assert src.refresh_kernel_drops() > 0  # the flood overflowed its buffer
+        assert src.stats["frames"] == 11  # and no camera frame was lost
+        cam.close()
+        flood.close()

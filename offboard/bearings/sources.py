@@ -41,7 +41,8 @@ DRAIN_BATCH = 256  # datagrams read per wake-up at most: other tasks run between
 DRAIN_INTERVAL_S = 0.005  # after a wake-up the reader rests this long: a flood costs <= 200 wake-ups/s
 RCVBUF = 1 << 21  # ask the kernel for a 2 MiB receive buffer (capped at net.core.rmem_max)
 MAX_SENDERS = 1024  # replay state kept for at most this many authenticated senders
-SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if os.uname().sysname == "Linux" else None)
+MAX_LANES = 8  # proven senders with a socket of their own (least recently proven closed first)
+KERNEL_DROPS_EVERY_S = 1.0  # /proc/net/udp read at most this often (the kernel's per-socket drop count)
 
 # Rejections made here, before the decoder (counted in ``rejected_frames`` with the decoder's).
 SOURCE_REASONS = ("not_allowed", "rate_limited", "unauthenticated", "bad_signature", "replayed")
@@ -290,7 +291,9 @@ class UdpBearingSource:
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._rest: asyncio.TimerHandle | None = None
-        self._kernel_drops = 0
+        self._lanes: OrderedDict = OrderedDict()  # proven sender -> its connected socket
+        self._drops: dict = {}  # socket inode -> kernel drop count (kept after a lane closes)
+        self._drops_t = -math.inf
 
     @classmethod
     def for_drone(cls, cfg, security: BearingFeedSecurity | None = None) -> "UdpBearingSource":
@@ -312,25 +315,27 @@ class UdpBearingSource:
     def rejected_total(self) -> int:
         return sum(self.rejected_frames.values()) + sum(self.rejected_bearings.values())
 
-    async def start(self) -> None:
-        if self._sock is not None:
-            return
-        self._queue = FrameQueue(self._queue_size, self.stats)
+    def _socket(self, port: int, peer=None) -> socket.socket:
         family = socket.AF_INET6 if ":" in self.bind_host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
-            if SO_RXQ_OVFL is not None:
-                try:
-                    sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)  # kernel drop count per datagram
-                except OSError:
-                    pass
-            sock.bind((self.bind_host, self._port))
+            if hasattr(socket, "SO_REUSEPORT"):  # lanes: connected sockets on the same port
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.bind((self.bind_host, port))
+            if peer is not None:
+                sock.connect(peer)
             sock.setblocking(False)
         except OSError:
             sock.close()
             raise
-        self._sock = sock
+        return sock
+
+    async def start(self) -> None:
+        if self._sock is not None:
+            return
+        self._queue = FrameQueue(self._queue_size, self.stats)
+        self._sock = self._socket(self._port)
         self._loop = asyncio.get_running_loop()
         self._rearm()
 
@@ -343,15 +348,40 @@ class UdpBearingSource:
         costs more than reading and rejecting a datagram, so a flood arriving one datagram at a
         time is read in batches; a lone camera frame is still read as soon as it arrives."""
         self._loop.remove_reader(self._sock.fileno())
-        self._drain()
+        self._drain(self._sock)
         self._rest = self._loop.call_later(DRAIN_INTERVAL_S, self._rearm)
+
+    def _open_lane(self, peer) -> None:
+        """A socket of its own for a proven sender: connected to it and bound to the same port
+        (SO_REUSEPORT), the kernel delivers that sender's datagrams there, into their own
+        buffer, so no flood from another socket can delay or drop them (Linux: a connected
+        socket wins the lookup over the unconnected one)."""
+        try:
+            lane = self._socket(self.port, peer)
+        except OSError as exc:
+            self.stats["lane_errors"] += 1
+            self.last_error = f"{peer[0]}:{peer[1]}: no lane ({exc})"
+            return
+        self._lanes[peer] = lane
+        self._loop.add_reader(lane.fileno(), self._drain, lane)
+        self.stats["lanes"] = len(self._lanes)
+        if len(self._lanes) > MAX_LANES:
+            _, old = self._lanes.popitem(last=False)
+            self._close_socket(old)
+
+    def _close_socket(self, sock: socket.socket) -> None:
+        self._loop.remove_reader(sock.fileno())
+        sock.close()
 
     async def close(self) -> None:
         if self._sock is not None:
+            self.refresh_kernel_drops()
             if self._rest is not None:
                 self._rest.cancel()
-            self._loop.remove_reader(self._sock.fileno())
-            self._sock.close()
+            for lane in self._lanes.values():
+                self._close_socket(lane)
+            self._lanes.clear()
+            self._close_socket(self._sock)
             self._sock = None
         if self._queue is not None:
             self._queue.close()
@@ -368,22 +398,39 @@ class UdpBearingSource:
             raise RuntimeError("UdpBearingSource: call start() before iterating")
         return self._queue.__aiter__()
 
-    def _drain(self) -> None:
+    def _drain(self, sock: socket.socket) -> None:
         """Read up to DRAIN_BATCH datagrams (the next wake-up reads the rest)."""
-        sock = self._sock
+        now = self.clock()
+        if now - self._drops_t > KERNEL_DROPS_EVERY_S:
+            self._drops_t = now
+            self.refresh_kernel_drops()
         for _ in range(DRAIN_BATCH):
             try:
-                data, anc, _, addr = sock.recvmsg(MAX_DATAGRAM + 1, 64)
+                data, addr = sock.recvfrom(MAX_DATAGRAM + 1)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:  # e.g. ICMP port unreachable reported on the socket
                 self.stats["socket_errors"] += 1
                 return
-            for level, kind, value in anc:
-                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
-                    self._kernel_drops = int.from_bytes(value[:4], "little")
-                    self.stats["kernel_drops"] = self._kernel_drops
             self.datagram(data, addr, self.clock())
+
+    def refresh_kernel_drops(self) -> int:
+        """``stats["kernel_drops"]``: datagrams the kernel dropped on a full receive buffer, over
+        this feed's sockets (Linux ``/proc/net/udp``; elsewhere 0)."""
+        socks = [s for s in [self._sock, *self._lanes.values()] if s is not None]
+        inodes = {str(os.fstat(s.fileno()).st_ino) for s in socks}
+        for table in ("/proc/net/udp", "/proc/net/udp6"):
+            try:
+                with open(table) as f:
+                    next(f)
+                    for line in f:
+                        col = line.split()
+                        if len(col) > 12 and col[9] in inodes:
+                            self._drops[col[9]] = int(col[12])
+            except (OSError, ValueError, StopIteration):
+                pass
+        self.stats["kernel_drops"] = sum(self._drops.values())
+        return self.stats["kernel_drops"]
 
     def _reject(self, reason: str, addr, what: str) -> None:
         self.rejected_frames[reason] += 1
@@ -436,6 +483,8 @@ class UdpBearingSource:
                 self.stats["emptied"] += 1  # nothing valid in it: it never reaches the queue
                 return
         self._budget.prove(sender, now)
+        if self._sock is not None and sender not in self._lanes and hasattr(socket, "SO_REUSEPORT"):
+            self._open_lane(sender)
         self.stats["frames"] += 1
         self.stats["measurements"] += len(wf.measurements)
         assert self._queue is not None
