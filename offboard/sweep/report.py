@@ -20,6 +20,7 @@ LABELS = {"noise_deg": "bearing noise, deg (per tangent axis)", "dropout": "bear
           "fov_half_angle_deg": "field of view half-angle, deg (180: none)", "range_m": "camera range, m",
           "camera_rate_hz": "camera frames per second", "max_age_s": "bearing hold, s",
           "leader_speed": "leaders' speed, m/s"}
+LOG_X = {"camera_rate_hz", "range_m"}
 FILE = "runs.parquet"
 
 
@@ -106,6 +107,8 @@ def plot_parameter(table: pa.Table, spec: SweepSpec, x: str, path: Path) -> Path
     a2.set_yscale("log")
     a2.axhline(spec.metrics.threshold, color="0.5", lw=0.8, ls="--")
     for a in (a1, a2):
+        if x in LOG_X:
+            a.set_xscale("log")
         a.set_xlabel(LABELS.get(x, x))
         a.grid(alpha=0.3)
     a1.legend(fontsize=8)

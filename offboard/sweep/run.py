@@ -58,7 +58,8 @@ def run_sweep(spec: SweepSpec, *, scheduler: str | None = None, workers: int | N
     processes (default: the machine's CPU count; 1 runs in this process)."""
     runs = expand(spec)
     tasks = make_tasks(spec, runs)
-    where = scheduler or f"{workers or os.cpu_count()} local processes"
+    n_local = workers or os.cpu_count() or 1
+    where = scheduler or ("this process" if n_local == 1 else f"{n_local} local processes")
     bar = Progress(f"sweep {spec.name}: {len(runs)} runs, {len(tasks)} tasks", len(runs), enabled=progress, counts=True)
     try:
         if scheduler:
