@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .core.configfile import ConfigError, LocatedYaml
+from .core.configfile import ConfigError, LocatedYaml, show
 from .formation import Formation, FormationError, make_formation
 
 KNOWN_KEYS = {"name", "description", "frame", "agents", "leaders", "edges", "normalize",
@@ -30,7 +30,7 @@ def _positions(y: LocatedYaml, key: str, wanted, d_hint=None):
             raise y.error(key, f"missing agent {a}")
         v = raw[a]
         if not isinstance(v, list) or not all(_number(x) for x in v):
-            raise y.error(f"{key}.{a}", f"must be a list of finite numbers, got {v!r}")
+            raise y.error(f"{key}.{a}", f"must be a list of finite numbers, got {show(v)}")
         out.append(v)
     extra = set(raw) - set(wanted)
     if extra:
@@ -63,26 +63,26 @@ def load_formation(path: str | Path) -> Formation:
             raise y.error(str(unknown[0]), f"unknown field (known: {', '.join(sorted(KNOWN_KEYS))})")
         for key in ("name", "description", "interpretation"):
             if key in data and not isinstance(data[key], str):
-                raise y.error(key, f"must be a string, got {data[key]!r}")
+                raise y.error(key, f"must be a string, got {show(data[key])}")
         for key in ("frame", "agents", "leaders", "edges"):
             if key not in data:
                 raise y.error(key, "missing (every formation file states it)")
         agents = data["agents"]
         if not _ids(agents):
-            raise y.error("agents", f"must be a list of integer ids, got {agents!r}")
+            raise y.error("agents", f"must be a list of integer ids, got {show(agents)}")
         if len(set(agents)) != len(agents):
             raise y.error("agents", f"duplicate ids in {agents}")
         leaders = data["leaders"]
         if not _ids(leaders):
-            raise y.error("leaders", f"must be a list of integer ids, got {leaders!r}")
+            raise y.error("leaders", f"must be a list of integer ids, got {show(leaders)}")
         pairs, bears = [], []
         if not isinstance(data["edges"], list):
             raise y.error("edges", "must be a list of [i, j] or [i, j, [g*_ij]]")
         for k, e in enumerate(data["edges"]):
             if not (isinstance(e, list) and len(e) in (2, 3) and _ids(e[:2])):
-                raise y.error(f"edges[{k}]", f"must be [i, j] or [i, j, [bearing]], got {e!r}")
+                raise y.error(f"edges[{k}]", f"must be [i, j] or [i, j, [bearing]], got {show(e)}")
             if len(e) == 3 and not (isinstance(e[2], list) and all(_number(x) for x in e[2])):
-                raise y.error(f"edges[{k}]", f"bearing must be a list of finite numbers, got {e[2]!r}")
+                raise y.error(f"edges[{k}]", f"bearing must be a list of finite numbers, got {show(e[2])}")
             pairs.append((e[0], e[1]))
             bears.append(e[2] if len(e) == 3 else None)
         nominal = _positions(y, "nominal_positions", agents)
@@ -91,7 +91,7 @@ def load_formation(path: str | Path) -> Formation:
             lp = nominal[[agents.index(a) for a in leaders]]
         normalize = data.get("normalize", False)
         if not isinstance(normalize, bool):
-            raise y.error("normalize", f"must be true or false, got {normalize!r}")
+            raise y.error("normalize", f"must be true or false, got {show(normalize)}")
     except FormationError:
         raise
     except ConfigError as exc:

@@ -61,6 +61,8 @@ class LocatedYaml:
             mark = exc.problem_mark or exc.context_mark
             line = mark.line + 1 if mark is not None else 1
             problem = exc.problem or str(exc).splitlines()[0]
+            if exc.problem == "second occurrence" and exc.context and exc.context_mark:  # a duplicate anchor
+                problem = f"{exc.context.split(';')[0]} (first at line {exc.context_mark.line + 1})"
             raise ConfigError(f"{self.path}:{line}: {_path_at_error(text) or DOCUMENT}: invalid YAML: {problem}") from None
         except yaml.YAMLError as exc:  # ReaderError: a control character
             pos = getattr(exc, "position", 0) or 0
@@ -89,8 +91,12 @@ class LocatedYaml:
             raise ConfigError(f"{self.path}:{line}: {DOCUMENT}: not UTF-8 text (byte 0x{raw[exc.start]:02x} "
                               f"at offset {exc.start})") from None
 
-    def _index(self, node, prefix: str) -> None:
+    def _index(self, node, prefix: str, seen_nodes: set | None = None) -> None:
         self.lines.setdefault(prefix, node.start_mark.line + 1)
+        seen_nodes = set() if seen_nodes is None else seen_nodes
+        if id(node) in seen_nodes:  # an alias: its fields are indexed where the anchor is
+            return
+        seen_nodes.add(id(node))
         if isinstance(node, yaml.MappingNode):
             seen: dict[str, int] = {}
             for key, value in node.value:
@@ -100,11 +106,11 @@ class LocatedYaml:
                     raise ConfigError(f"{self.path}:{line}: {name}: duplicate key (first at line {seen[key.value]})")
                 if isinstance(key, yaml.ScalarNode):
                     seen[key.value] = line
-                self._index(value, name)
+                self._index(value, name, seen_nodes)
                 self.lines[name] = line
         elif isinstance(node, yaml.SequenceNode):
             for k, item in enumerate(node.value):
-                self._index(item, f"{prefix}[{k}]")
+                self._index(item, f"{prefix}[{k}]", seen_nodes)
 
     def line(self, field: str) -> int | None:
         """Line of ``field`` or of its nearest known parent."""
@@ -165,6 +171,38 @@ def _path_at_error(text: str) -> str:
         if frame[0] == "map" and frame[1] not in (None, "", "?") and not frame[2]:  # inside this key's value
             out += f".{frame[1]}" if out else str(frame[1])
     return out
+
+
+def show(x, limit: int = 80) -> str:
+    """``repr(x)`` cut to ``limit`` characters, in bounded time (a YAML alias bomb stays cheap)."""
+    parts: list[str] = []
+    left = [limit + 1]
+
+    def emit(text: str) -> None:
+        parts.append(text[:left[0]])
+        left[0] -= len(text)
+
+    def walk(v) -> None:
+        if isinstance(v, (list, tuple, dict)):
+            items = v.items() if isinstance(v, dict) else v
+            emit("{" if isinstance(v, dict) else "[")
+            for k, item in enumerate(items):
+                if left[0] <= 0:
+                    return
+                if k:
+                    emit(", ")
+                if isinstance(v, dict):
+                    walk(item[0])
+                    emit(": ")
+                    item = item[1]
+                walk(item)
+            emit("}" if isinstance(v, dict) else "]")
+        else:
+            emit(repr(v) if not isinstance(v, str) or len(v) <= limit else repr(v[:limit]))
+
+    walk(x)
+    text = "".join(parts)
+    return text if left[0] > 0 else text[:limit] + "..."
 
 
 def _kind(x) -> str:
@@ -231,44 +269,44 @@ def _convert(tp, x, doc: LocatedYaml, fld: str, rules: Rules | None):
     if origin is Literal:
         if any(x == a and type(x) is type(a) for a in args):
             return x
-        raise _Bad(f"must be one of {', '.join(map(repr, args))}, got {x!r}")
+        raise _Bad(f"must be one of {', '.join(map(repr, args))}, got {show(x)}")
     if dataclasses.is_dataclass(tp):
         return build(tp, x, doc, fld, rules)
     if tp is bool:
         if isinstance(x, bool):
             return x
-        raise _Bad(f"must be true or false, got {x!r}")
+        raise _Bad(f"must be true or false, got {show(x)}")
     if tp is int:
         if isinstance(x, int) and not isinstance(x, bool):
             return x
-        raise _Bad(f"must be an integer, got {x!r}")
+        raise _Bad(f"must be an integer, got {show(x)}")
     if tp is float:
         if not _is_number(x):
-            raise _Bad(f"must be a number, got {x!r}")
+            raise _Bad(f"must be a number, got {show(x)}")
         if not math.isfinite(x):
-            raise _Bad(f"must be a finite number, got {x!r}")
+            raise _Bad(f"must be a finite number, got {show(x)}")
         return float(x)
     if tp is str:
         if isinstance(x, str):
             return x
-        raise _Bad(f"must be a string, got {x!r}")
+        raise _Bad(f"must be a string, got {show(x)}")
     if origin is tuple or tp is tuple:
         n = None if (not args or args[-1] is Ellipsis) else len(args)
         if not (isinstance(x, (list, tuple)) and all(_is_number(v) for v in x) and (n is None or len(x) == n)):
-            raise _Bad(f"must be a list of {n or 'any number of'} numbers, got {x!r}")
+            raise _Bad(f"must be a list of {n or 'any number of'} numbers, got {show(x)}")
         if not all(math.isfinite(v) for v in x):
-            raise _Bad(f"must be finite numbers, got {list(x)!r}")
+            raise _Bad(f"must be finite numbers, got {show(x)}")
         return tuple(float(v) for v in x)
     if origin is dict or tp is dict:
         if not isinstance(x, dict):
             raise _Bad(f"must be a mapping, got {_kind(x)}")
         for k, v in x.items():
             if not isinstance(k, str):
-                raise _Bad(f"keys must be names, got {k!r}")
+                raise _Bad(f"keys must be names, got {show(k)}")
             if not (v is None or isinstance(v, (str, bool)) or _is_number(v)):
                 raise doc.error(f"{fld}.{k}", f"must be a number, string, true/false or null, got {_kind(v)}")
             if _is_number(v) and not math.isfinite(v):
-                raise doc.error(f"{fld}.{k}", f"must be a finite number, got {v!r}")
+                raise doc.error(f"{fld}.{k}", f"must be a finite number, got {show(v)}")
         return dict(x)
     raise TypeError(f"configfile: unsupported field type {tp!r} for {fld}")
 
