@@ -37,8 +37,11 @@ class EstimateParams:
     (docs/simulator.md, "Fidelity to PX4 SIH"; benchmarks/px4_sitl/flight_errors.py).
 
     Velocity error = a Gauss-Markov bias: std ``vel_bias_sigma`` north (and east unless
-    ``vel_bias_sigma_e``), ``vel_bias_sigma_z`` down; correlation times ``vel_bias_tau_s``
-    horizontal, ``vel_bias_tau_z_s`` down.
+    ``vel_bias_sigma_e``), ``vel_bias_sigma_z`` down; correlation times ``vel_bias_tau_s`` north
+    (and east unless ``vel_bias_tau_e_s``), ``vel_bias_tau_z_s`` down; the horizontal ones then
+    high-passed with time constant ``vel_bias_highpass_s`` (0 = not): PX4's horizontal velocity
+    error has little power below ~0.03 Hz (its autocorrelation goes negative after ~6 s); the
+    sigmas are the std before the high-pass.
     Position error = a constant per-vehicle offset (the EKF origin's error; std
     ``pos_offset_sigma_m`` horizontal, ``pos_offset_sigma_z_m`` down) + the velocity bias
     integrated with a leak (the EKF integrates its velocity error, GPS pulls the position back:
@@ -56,19 +59,21 @@ class EstimateParams:
 
     enabled: bool = True
     pos_bias_sigma_m: float = 0.06
-    height_extra: float = 3.0
-    pos_bias_tau_s: float = 4.0
-    pos_offset_sigma_m: float = 0.03
-    pos_offset_sigma_z_m: float = 0.36
-    vel_bias_sigma: float = 0.14
-    vel_bias_sigma_e: float | None = 0.37
-    vel_bias_sigma_z: float = 0.165
-    vel_bias_tau_s: float = 4.6
-    vel_bias_tau_z_s: float = 4.2
+    height_extra: float = 3.2
+    pos_bias_tau_s: float = 5.0
+    pos_offset_sigma_m: float = 0.0
+    pos_offset_sigma_z_m: float = 0.40
+    vel_bias_sigma: float = 0.18
+    vel_bias_sigma_e: float | None = 0.50
+    vel_bias_sigma_z: float = 0.175
+    vel_bias_tau_s: float = 5.5
+    vel_bias_tau_e_s: float | None = 6.5
+    vel_bias_highpass_s: float = 8.0
+    vel_bias_tau_z_s: float = 4.5
     pos_follows_vel_s: float = 0.75
-    pos_follows_vel_z_s: float = 1.0
-    common_share: tuple[float, float, float] = (0.3, 0.7, 0.6)
-    offset_common_share: tuple[float, float, float] = (0.1, 0.8, 0.5)
+    pos_follows_vel_z_s: float = 1.2
+    common_share: tuple[float, float, float] = (0.3, 0.75, 0.6)
+    offset_common_share: tuple[float, float, float] = (0.1, 0.8, 0.6)
     bias_order: int = 2
     pos_noise_m: float = 0.002
     vel_noise: float = 0.01
@@ -76,10 +81,14 @@ class EstimateParams:
     def __post_init__(self) -> None:
         _check_nonneg(self, ("pos_bias_sigma_m", "height_extra", "pos_bias_tau_s", "pos_offset_sigma_m",
                              "pos_offset_sigma_z_m", "vel_bias_sigma", "vel_bias_sigma_z", "vel_bias_tau_s",
-                             "vel_bias_tau_z_s", "pos_follows_vel_s", "pos_follows_vel_z_s", "pos_noise_m",
+                             "vel_bias_tau_z_s", "vel_bias_highpass_s", "pos_follows_vel_s", "pos_follows_vel_z_s", "pos_noise_m",
                              "vel_noise"))
         if self.vel_bias_sigma_e is not None:
             _check_nonneg(self, ("vel_bias_sigma_e",))
+        if self.vel_bias_tau_e_s is not None:
+            _check_nonneg(self, ("vel_bias_tau_e_s",))
+            if self.vel_bias_tau_e_s <= 0:
+                raise ValueError("EstimateParams: vel_bias_tau_e_s must be > 0")
         if min(self.pos_bias_tau_s, self.vel_bias_tau_s, self.vel_bias_tau_z_s) <= 0:
             raise ValueError("EstimateParams: pos_bias_tau_s, vel_bias_tau_s and vel_bias_tau_z_s must be > 0")
         if self.bias_order not in (1, 2):
@@ -93,9 +102,23 @@ class EstimateParams:
     def off(cls) -> "EstimateParams":
         return cls(enabled=False)
 
+    @classmethod
+    def sih_hover(cls) -> "EstimateParams":
+        """The earlier fit to one SIH vehicle hovering (tests/data/px4_sih): quieter and faster
+        than PX4 in formation flight, one horizontal std, no coupling, no common part."""
+        return cls(pos_bias_sigma_m=0.12, height_extra=1.45, pos_bias_tau_s=3.2, pos_offset_sigma_m=0.16,
+                   pos_offset_sigma_z_m=0.33, vel_bias_sigma=0.185, vel_bias_sigma_e=None, vel_bias_sigma_z=0.16,
+                   vel_bias_tau_s=2.4, vel_bias_tau_e_s=None, vel_bias_tau_z_s=3.4, vel_bias_highpass_s=0.0,
+                   pos_follows_vel_s=0.0, pos_follows_vel_z_s=0.0, common_share=(0.0, 0.0, 0.0),
+                   offset_common_share=(0.0, 0.0, 0.0))
+
     def vel_sigma(self) -> np.ndarray:
         e = self.vel_bias_sigma if self.vel_bias_sigma_e is None else self.vel_bias_sigma_e
         return np.array([self.vel_bias_sigma, e, self.vel_bias_sigma_z])
+
+    def vel_tau(self) -> np.ndarray:
+        e = self.vel_bias_tau_s if self.vel_bias_tau_e_s is None else self.vel_bias_tau_e_s
+        return np.array([self.vel_bias_tau_s, e, self.vel_bias_tau_z_s])
 
 
 class _GaussMarkov:
@@ -147,12 +170,15 @@ class EstimateModel:
                                            + np.sqrt(oc) * self.rng.standard_normal(3))
             self._pos = _GaussMarkov(self.n, pos_sigma, np.full(3, P.pos_bias_tau_s), P.bias_order, self.rng,
                                      P.common_share)
-            vel_tau = np.array([P.vel_bias_tau_s, P.vel_bias_tau_s, P.vel_bias_tau_z_s])
-            self._vel = _GaussMarkov(self.n, P.vel_sigma(), vel_tau, P.bias_order, self.rng, P.common_share)
+            self._vel = _GaussMarkov(self.n, P.vel_sigma(), P.vel_tau(), P.bias_order, self.rng, P.common_share)
             self._follow_t = np.array([P.pos_follows_vel_s, P.pos_follows_vel_s, P.pos_follows_vel_z_s])
-            self.vel_bias = self._vel.x
-            self._follow = self._follow_t * self.vel_bias  # near its stationary state (T << tau)
-            self.pos_bias = self.pos_offset + self._follow + self._pos.x
+            self._slow = np.zeros((self.n, 3))    # the high-pass's low-pass state
+            self._follow = np.zeros((self.n, 3))
+            # the high-pass and the leak start at zero: run them into their stationary state
+            warm = 5.0 * max(P.vel_bias_highpass_s, P.pos_follows_vel_s, P.pos_follows_vel_z_s)
+            for _ in range(int(math.ceil(warm / self.WARMUP_STEP_S))):
+                self._advance(self.WARMUP_STEP_S)
+            self._advance(0.0)
         else:
             self.pos_bias = np.zeros((self.n, 3))
             self.vel_bias = np.zeros((self.n, 3))
@@ -170,14 +196,25 @@ class EstimateModel:
         if self._pending_dt < self.UPDATE_PERIOD_S:
             return
         dt, self._pending_dt = self._pending_dt, 0.0
-        self._pos.update(dt)
-        self._vel.update(dt)
-        self.vel_bias = self._vel.x
-        # p' = v - p / T, exact for v constant over dt; T = 0: not coupled
-        T = self._follow_t
-        with np.errstate(divide="ignore", invalid="ignore"):
-            phi = np.where(T > 0, np.exp(-dt / np.where(T > 0, T, 1.0)), 0.0)
-        self._follow = phi * self._follow + T * (1.0 - phi) * self.vel_bias
+        self._advance(dt)
+
+    WARMUP_STEP_S = 0.1
+
+    def _advance(self, dt: float) -> None:
+        P = self.params
+        if dt > 0:
+            self._pos.update(dt)
+            self._vel.update(dt)
+        x = self._vel.x
+        if P.vel_bias_highpass_s > 0:  # horizontal: v = x - s, s' = (x - s) / T_hp
+            if dt > 0:
+                self._slow[:, :2] += (1.0 - math.exp(-dt / P.vel_bias_highpass_s)) * (x[:, :2] - self._slow[:, :2])
+            x = x - self._slow
+        if dt > 0:  # p' = v - p / T, exact for v constant over dt; T = 0: not coupled
+            T = self._follow_t
+            phi = np.exp(-dt / np.where(T > 0, T, 1.0)) * (T > 0)
+            self._follow = phi * self._follow + T * (1.0 - phi) * x
+        self.vel_bias = x
         self.pos_bias = self.pos_offset + self._follow + self._pos.x
 
     def bias(self) -> tuple[np.ndarray, np.ndarray]:

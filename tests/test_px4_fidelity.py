@@ -20,6 +20,11 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("px4_sih_trace", ROOT / "benchmarks" / "px4_sitl" / "sih_trace.py")
 st = sys.modules.setdefault("px4_sih_trace", importlib.util.module_from_spec(_spec))
 _spec.loader.exec_module(st)
+_spec = importlib.util.spec_from_file_location("px4_flight_errors", ROOT / "benchmarks" / "px4_sitl" / "flight_errors.py")
+fe = sys.modules.setdefault("px4_flight_errors", importlib.util.module_from_spec(_spec))
+_spec.loader.exec_module(fe)
+
+from sim_bridge.estimator import EstimateParams  # noqa: E402
 
 # (key of sih_trace.fidelity's result, bound on its absolute value)
 BOUNDS = {
@@ -77,13 +82,58 @@ def test_bounds_reject_the_previous_model(traces):
 
 
 def test_estimate_model_matches_the_recorded_hover(traces):
+    """The hover fit (EstimateParams.sih_hover) against the two recorded hovers. The defaults are
+    fitted to formation flight (next test), where PX4's errors are larger and slower: they fail
+    here, as the hover fit fails there."""
     rec = st.recorded_stats(traces)
     assert 0.1 < rec["pos_sd_h"] < 0.13 and 0.15 < rec["vel_sd_h"] < 0.2  # the recording itself
-    model = st.model_stats()
-    off = [(k, round(model[k] / rec[k], 2)) for k in rec
-           if not FACTORS[k.split("_")[1]][0] <= model[k] / rec[k] <= FACTORS[k.split("_")[1]][1]]
-    assert off == []
+    model = st.model_stats(EstimateParams.sih_hover())
+    assert _outside(model, rec, FACTORS) == []
     _, _, previous = st.previous_model()
     old = st.model_stats(previous, n=100)
-    off = [k for k in rec if not FACTORS[k.split("_")[1]][0] <= old[k] / rec[k] <= FACTORS[k.split("_")[1]][1]]
-    assert {"vel_sd_h", "vel_tau_h", "vel_hf_h", "pos_tau_h"} <= set(off)
+    assert {"vel_sd_h", "vel_tau_h", "vel_hf_h", "pos_tau_h"} <= set(_outside(old, rec, FACTORS))
+    assert {"vel_sd_h", "vel_tau_h"} <= set(_outside(st.model_stats(n=100), rec, FACTORS))
+
+
+def _outside(model: dict, rec: dict, factors: dict) -> list[str]:
+    """Keys whose model / recorded ratio is outside factors[kind] (kind: "sd", "tau", ...)."""
+    out = []
+    for k in rec:
+        kind = _kind(k)
+        if kind in factors and not factors[kind][0] <= model[k] / rec[k] <= factors[kind][1]:
+            out.append(k)
+    return out
+
+
+def _kind(key: str) -> str:
+    parts = key.split("_")
+    if parts[0] in ("pos", "vel"):
+        return parts[1] if parts[1] != "offset" else "offset"
+    return "_".join(parts[:-1])
+
+
+# formation flight (26 PX4 trials x 4 vehicles, mission time 30-60 s, tests/data/px4_sih/
+# formation_errors.csv.gz): EstimateModel / recorded, per axis. The fit is within 0.8-1.12 of
+# every figure (docs/simulator.md); hf (white noise, 5 Hz extract) is not compared.
+FORMATION_FACTORS = {"sd": (0.85, 1.15), "tau": (0.72, 1.3), "xc": (0.8, 1.2), "pv": (0.85, 1.15),
+                     "offset": (0.75, 1.33), "offset_rel": (0.75, 1.33)}
+
+
+def _decimated(groups, every: int):
+    return [[w[::every] for w in g] for g in groups]
+
+
+def test_estimate_model_matches_formation_flight():
+    path = st.DATA / "formation_errors.csv.gz"
+    if not path.exists():
+        pytest.skip(f"{path} missing")
+    groups, roles, dt = fe.load_export(path)
+    assert sum(map(len, groups)) == 104 and {"leader", "follower"} == {r for g in roles for r in g}
+    rec = fe.error_stats(groups, dt)
+    # the recording itself: east velocity error 2.7x north, common to the vehicles of a trial
+    assert 2.3 < rec["vel_sd_e"] / rec["vel_sd_n"] < 3.0 and rec["vel_xc_e"] > 0.6 and rec["pv_e"] > 0.85
+    every = int(round(dt / fe.DT))
+    model = fe.error_stats(_decimated(fe.model_windows(worlds=30, warmup_s=5.0), every), dt)
+    assert _outside(model, rec, FORMATION_FACTORS) == []
+    hover = fe.error_stats(_decimated(fe.model_windows(EstimateParams.sih_hover(), worlds=30, warmup_s=5.0), every), dt)
+    assert {"vel_sd_e", "vel_tau_e", "vel_xc_e", "pv_e", "offset_rel_e"} <= set(_outside(hover, rec, FORMATION_FACTORS))

@@ -340,7 +340,7 @@ def test_vectorised_step_equals_per_vehicle_steps():
 
 def test_estimate_errors_have_the_observed_size():
     n = 200
-    est = EstimateModel(n, EstimateParams(), np.random.default_rng(1))
+    est = EstimateModel(n, EstimateParams.sih_hover(), np.random.default_rng(1))  # the facts are hover figures; the defaults: tests/test_px4_fidelity.py
     truth_p = np.zeros((n, 3))
     truth_v = np.zeros((n, 3))
     perr, verr = [], []

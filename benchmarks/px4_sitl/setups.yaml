@@ -12,6 +12,15 @@ setups:
     altitude: 5.0
     px4_params: {COM_OBL_RC_ACT: 5}
     camera: [--positions, truth, --frame, ned, --noise-deg, "0"]
+  square_sim_hover:
+    # as square; --backend sim only: the simulator's estimate model as fitted to one SIH vehicle
+    # hovering (EstimateParams.sih_hover, the defaults before the formation-flight fit)
+    formation: configs/drones/px4-sitl/square.yaml
+    homes: [[4, 0], [4, 4], [-3, 7], [-4, -3]]
+    altitude: 5.0
+    px4_params: {COM_OBL_RC_ACT: 5}
+    camera: [--positions, truth, --frame, ned, --noise-deg, "0"]
+    sim_estimate: {preset: sih_hover}
   square_estimate:
     # as square, but the camera forms bearings from PX4's estimate (GLOBAL_POSITION_INT), the setup
     # the issue's first trials used: judged on the estimate-based error

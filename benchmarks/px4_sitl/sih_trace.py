@@ -384,12 +384,15 @@ def step_section_end(traces: list[Trace]) -> float:
 
 
 def previous_model():
-    """sim_bridge's defaults before this fit (VehicleLimits, DelayParams, EstimateParams)."""
+    """sim_bridge's defaults before the hover fit (VehicleLimits, DelayParams, EstimateParams; the
+    estimate model's later parts, per-axis east figures, coupling, common share, off)."""
+    import dataclasses
+
     from sim_bridge.estimator import DelayParams, EstimateParams
     from sim_bridge.physics import VehicleLimits
     return (VehicleLimits(tilt_delay_s=0.0, tilt_time_constant=0.05),
             DelayParams(delay_s_xy=0.15, delay_s_z=0.03),
-            EstimateParams(pos_bias_sigma_m=0.15, height_extra=3.0, pos_bias_tau_s=30.0, pos_offset_sigma_m=0.0,
+            dataclasses.replace(EstimateParams.sih_hover(), pos_bias_sigma_m=0.15, height_extra=3.0, pos_bias_tau_s=30.0, pos_offset_sigma_m=0.0,
                            pos_offset_sigma_z_m=0.0, vel_bias_sigma=0.14, vel_bias_sigma_z=0.14,
                            vel_bias_tau_s=20.0, vel_bias_tau_z_s=20.0, bias_order=1, pos_noise_m=0.03,
                            vel_noise=0.05))

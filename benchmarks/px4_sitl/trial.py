@@ -69,12 +69,28 @@ def wait_rusage(proc: subprocess.Popen, timeout: float) -> tuple[int, float]:
     return proc.returncode, ru.ru_utime + ru.ru_stime
 
 
+def sim_estimate(spec: dict | None) -> dict:
+    """The world's ``estimate`` section from a setup's ``sim_estimate`` (EstimateParams fields;
+    ``preset: sih_hover`` starts from EstimateParams.sih_hover() instead of the defaults)."""
+    import dataclasses
+
+    from sim_bridge.estimator import EstimateParams
+    spec = dict(spec or {})
+    out: dict = {"enabled": True}
+    if spec.pop("preset", None) == "sih_hover":
+        out.update({k: (list(v) if isinstance(v, tuple) else v)
+                    for k, v in dataclasses.asdict(EstimateParams.sih_hover()).items()})
+    out.update(spec)
+    return out
+
+
 class SimSwarm:
     """The built-in simulator in place of SihSwarm (--backend sim): one `offboard sim` on port offset
     ``offset`` (sysid k+1, truth on 19410+offset+k), vehicles on the ground at ``homes_ne``, disarmed,
     estimate error and delay on; the world YAML is written to ``rundir/world.yaml``."""
 
-    def __init__(self, formation: Path, homes_ne, rundir: Path, offset: int, params: dict, seed: int | None):
+    def __init__(self, formation: Path, homes_ne, rundir: Path, offset: int, params: dict, seed: int | None,
+                 estimate: dict | None = None):
         from sim_bridge.params import PX4_PARAMS
         known = {p.name for p in PX4_PARAMS}
         self.skipped_params = sorted(set(params) - known)
@@ -83,7 +99,7 @@ class SimSwarm:
         world = {"description": "benchmarks/px4_sitl/trial.py --backend sim: the setup's homes, on the ground",
                  "origin": dict(zip(("lat", "lon", "alt"), px4_sitl.DEFAULT_HOME)),
                  "spawn": {"airborne": False, "frame": "ned", "positions": [[float(h[0]), float(h[1])] for h in homes_ne]},
-                 "estimate": {"enabled": True}, "delay": {"enabled": True},
+                 "estimate": sim_estimate(estimate), "delay": {"enabled": True},
                  "params": {k: v for k, v in params.items() if k in known}}
         rundir.mkdir(parents=True, exist_ok=True)
         self.world.write_text(yaml.safe_dump(world, sort_keys=False, default_flow_style=None))
@@ -155,7 +171,8 @@ def run_trial(setup: dict, law: dict, out: Path, *, duration: float, lead: float
     sysid_map = ",".join(f"{sysid0 + k}:{a}" for k, a in enumerate(ids))
 
     if sim:
-        swarm = SimSwarm(formation, homes, out / "sim", first, setup.get("px4_params", {}), seed)
+        swarm = SimSwarm(formation, homes, out / "sim", first, setup.get("px4_params", {}), seed,
+                         setup.get("sim_estimate"))
     else:
         swarm = px4_sitl.SihSwarm(build, homes, out / "px4", first=first, params=setup.get("px4_params", {}))
     result: dict = {"setup": setup, "law": law, "backend": backend, "first_index": first, "duration": duration,
