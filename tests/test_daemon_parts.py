@@ -138,3 +138,30 @@ def test_offboard_run_reports_a_taken_port(tmp_path, capsys):
         add_arguments(p)
         assert run(p.parse_args([str(cfg)])) == 1
     assert f"vehicle 1: cannot open udpin://127.0.0.1:{port}" in capsys.readouterr().err
+
+
+async def test_first_of_runs_children_and_cancels_the_rest():
+    """The daemon's races (handshake vs link loss vs stop) are children of one TaskGroup: the
+    first to finish wins, the others are cancelled before first_of returns, errors come back."""
+    import asyncio
+
+    from offboard.daemon.service import first_of
+
+    cancelled = []
+
+    async def slow():
+        try:
+            await asyncio.sleep(30)
+        except asyncio.CancelledError:
+            cancelled.append("slow")
+            raise
+
+    async def fails():
+        raise ValueError("refused")
+
+    done = await first_of({"slow": slow, "fast": lambda: asyncio.sleep(0, result=7)})
+    assert done == {"fast": (7, None)} and cancelled == ["slow"]
+    done = await first_of({"slow": slow, "fails": fails})
+    assert list(done) == ["fails"] and isinstance(done["fails"][1], ValueError)
+    assert await first_of({"slow": slow}, timeout=0.01) == {}
+    assert cancelled == ["slow"] * 3

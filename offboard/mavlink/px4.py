@@ -288,10 +288,6 @@ class MavlinkVehicle:
     def time_boot_ms(self) -> int:
         return int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
 
-    def heartbeat_task(self, period: float = 1.0):
-        """Coroutine sending our HEARTBEAT at 1 Hz; the owner runs it in its TaskGroup."""
-        return send_heartbeats(self.link, period)
-
     # ----- receive side -----
     def _on_message(self, msg) -> None:
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
