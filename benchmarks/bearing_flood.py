@@ -360,7 +360,9 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
                         "real_frames": st.get("frames", 0), "real_frames_per_s": st.get("frames", 0) / wall,
                         "emptied": st.get("emptied", 0),
                         "book_accepted": s1["book_accepted"] - s0["book_accepted"],
-                        "displaced": {"kernel_drops": st.get("kernel_drops", 0), "overflow": st.get("overflow", 0),
+                        "kernel_drops": st.get("kernel_drops", 0) - st.get("lane_kernel_drops", 0),
+                        "displaced": {"lane_kernel_drops": st.get("lane_kernel_drops", 0),
+                                      "overflow": st.get("overflow", 0),
                                       "book_dropped": _delta(s0["book_dropped"], s1["book_dropped"])},
                         "rejected_frames": _delta(s0["rejected_frames"], s1["rejected_frames"]),
                         "rejected_bearings": _delta(s0["rejected_bearings"], s1["rejected_bearings"]),
@@ -414,7 +416,8 @@ def report(out: dict) -> str:
             f"{r} {f['rejected_bearings'].get(r, 0)}/{eb[r]}" for r in sorted(set(eb) | set(f["rejected_bearings"]))),
         f"real frames sent / accepted (displaced): calm {c['real_sent']} / {c['real_frames']} ({c['real_displaced']}), "
         f"flood {f['real_sent']} / {f['real_frames']} ({f['real_displaced']}); at the feed during the flood: "
-        f"{f['displaced']}; calm: {c['displaced']}",
+        f"{f['displaced']}; calm: {c['displaced']}; flood datagrams the kernel dropped (buffer full, unread): "
+        f"{f['kernel_drops']}",
         f"follower motion (distance from the window's median position): calm rms {c['motion']['rms_m']:.3f} m, "
         f"max {c['motion']['max_m']:.3f} m; flood rms {f['motion']['rms_m']:.3f} m, max {f['motion']['max_m']:.3f} m; "
         f"median shift {out['median_shift_m']:.3f} m",

@@ -41,14 +41,15 @@ async def test_flood_of_invalid_bearings_displaces_nothing_and_moves_nothing(tmp
     assert sender["rate"] > 0.8 * 3000  # the flood really was ~100x the 30 Hz camera
 
     # real frames never displaced: every camera frame of the window accepted, nothing lost on the way
-    assert flood["displaced"] == {"kernel_drops": 0, "overflow": 0, "book_dropped": {}}, flood["displaced"]
+    assert flood["displaced"] == {"lane_kernel_drops": 0, "overflow": 0, "book_dropped": {}}, flood["displaced"]
     assert abs(flood["real_displaced"]) <= 2, (flood["real_sent"], flood["real_frames"])  # window edges
     assert flood["real_sent"] > 0.5 * 30 * flood["wall_s"]  # the camera kept sending (in sim time)
     assert flood["hold_bearings"] == 0
 
-    # every flood datagram counted exactly once, under a reason; none accepted
-    rejected = sum(flood["rejected_frames"].values()) + flood.get("emptied", 0)
-    assert rejected == N, (rejected, flood["rejected_frames"], flood.get("emptied"))
+    # every flood datagram counted exactly once, under a reason (or by the kernel, when a starved
+    # daemon left its buffer full); none accepted
+    rejected = sum(flood["rejected_frames"].values()) + flood["emptied"]
+    assert rejected + flood["kernel_drops"] == N, (rejected, flood["kernel_drops"], flood["rejected_frames"])
     sent_frames, sent_bearings = bearing_flood.expected_counts(sender)
     for reason, n in flood["rejected_frames"].items():
         assert reason == "rate_limited" or n <= sent_frames[reason], (reason, n, sent_frames[reason])

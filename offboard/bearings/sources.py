@@ -39,7 +39,11 @@ AUTH_MAGIC = b"BHS1"  # authenticated datagram: AUTH_MAGIC + HMAC-SHA256(key, pa
 AUTH_TAG = 32
 DRAIN_BATCH = 256  # datagrams read per wake-up at most: other tasks run between batches
 DRAIN_INTERVAL_S = 0.005  # after a wake-up the reader rests this long: a flood costs <= 200 wake-ups/s
-RCVBUF = 1 << 21  # ask the kernel for a 2 MiB receive buffer (capped at net.core.rmem_max)
+# receive buffers (the kernel doubles them, capped at 2 x net.core.rmem_max): the shared socket's
+# is small, so that a flood waits at most ~0.2 s there (older garbage is dropped by the kernel, the
+# cheapest rejection there is, and a new camera's first frame is not stale); a lane's is large
+RCVBUF = 1 << 18
+LANE_RCVBUF = 1 << 20
 MAX_SENDERS = 1024  # replay state kept for at most this many authenticated senders
 MAX_LANES = 8  # proven senders with a socket of their own (least recently proven closed first)
 KERNEL_DROPS_EVERY_S = 1.0  # /proc/net/udp read at most this often (the kernel's per-socket drop count)
@@ -294,6 +298,7 @@ class UdpBearingSource:
         self._lanes: OrderedDict = OrderedDict()  # proven sender -> its connected socket
         self._drops: dict = {}  # socket inode -> kernel drop count (kept after a lane closes)
         self._drops_t = -math.inf
+        self._lane_inodes: set = set()
 
     @classmethod
     def for_drone(cls, cfg, security: BearingFeedSecurity | None = None) -> "UdpBearingSource":
@@ -319,7 +324,7 @@ class UdpBearingSource:
         family = socket.AF_INET6 if ":" in self.bind_host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF if peer is None else LANE_RCVBUF)
             if hasattr(socket, "SO_REUSEPORT"):  # lanes: connected sockets on the same port
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             sock.bind((self.bind_host, port))
@@ -416,9 +421,11 @@ class UdpBearingSource:
 
     def refresh_kernel_drops(self) -> int:
         """``stats["kernel_drops"]``: datagrams the kernel dropped on a full receive buffer, over
-        this feed's sockets (Linux ``/proc/net/udp``; elsewhere 0)."""
-        socks = [s for s in [self._sock, *self._lanes.values()] if s is not None]
-        inodes = {str(os.fstat(s.fileno()).st_ino) for s in socks}
+        this feed's sockets, ``stats["lane_kernel_drops"]`` those of the lanes (proven senders)
+        (Linux ``/proc/net/udp``; elsewhere 0)."""
+        lanes = {str(os.fstat(s.fileno()).st_ino) for s in self._lanes.values()}
+        self._lane_inodes |= lanes
+        inodes = lanes | ({str(os.fstat(self._sock.fileno()).st_ino)} if self._sock is not None else set())
         for table in ("/proc/net/udp", "/proc/net/udp6"):
             try:
                 with open(table) as f:
@@ -430,6 +437,7 @@ class UdpBearingSource:
             except (OSError, ValueError, StopIteration):
                 pass
         self.stats["kernel_drops"] = sum(self._drops.values())
+        self.stats["lane_kernel_drops"] = sum(v for k, v in self._drops.items() if k in self._lane_inodes)
         return self.stats["kernel_drops"]
 
     def _reject(self, reason: str, addr, what: str) -> None:
