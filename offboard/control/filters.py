@@ -6,9 +6,54 @@ Both act element-wise on arrays of any fixed shape (agents x axes x batch), one 
 from __future__ import annotations
 
 import numpy as np
-from scipy import signal
 
 NYQUIST_FRACTION = 0.45  # the cut-off is clamped below this fraction of the sample rate
+
+
+def butter_lowpass_sos(order: int, cutoff_hz: float, fs: float) -> np.ndarray:
+    """``scipy.signal.butter(order, cutoff_hz, fs=fs, output="sos")`` in closed form (equal to 1e-12,
+    tests/test_control_filters.py), without importing scipy.signal (1.5 CPU-s per process).
+
+    Analog Butterworth poles pre-warped and mapped by the bilinear transform, all zeros at z = -1;
+    sections ordered and paired as scipy's zpk2sos (the pole pair nearest the unit circle last; an odd
+    order's real pole over (1, -p, 0)), the whole gain in the first section.
+    """
+    n = int(order)
+    if n < 1:
+        raise ValueError(f"butter_lowpass_sos: order must be >= 1, got {order!r}")
+    if not 0.0 < cutoff_hz < fs / 2.0:
+        raise ValueError(f"butter_lowpass_sos: cutoff_hz must be in (0, fs/2 = {fs / 2.0}), got {cutoff_hz!r}")
+    warped = 4.0 * np.tan(np.pi * (2.0 * cutoff_hz / fs) / 2.0)  # scipy's pre-warp at its internal fs = 2
+    m = np.arange(-n + 1, n, 2)
+    analog = warped * -np.exp(1j * np.pi * m / (2 * n))
+    gain = warped ** n * np.real(1.0 / np.prod(4.0 - analog))
+    half = m <= 0  # one pole of each conjugate pair (imag > 0), and the real pole (m = 0) of an odd order
+    poles, real = ((4.0 + analog) / (4.0 - analog))[half], m[half] == 0
+    worst_first = np.argsort(np.abs(1.0 - np.abs(poles)), kind="stable")  # nearest |z| = 1 first
+    sos = np.zeros((len(poles), 6))
+    origin_zero = n % 2 == 1  # scipy pads an odd order with a pole and a zero at z = 0
+    for si, g in zip(range(len(poles) - 1, -1, -1), worst_first):
+        p = poles[g]
+        # scipy's pairing: a section takes the zero at 0 if it is nearer its pole than -1 (or is the last left)
+        takes_origin = origin_zero and (abs(p) < abs(p + 1.0) or si == 0)
+        origin_zero = origin_zero and not takes_origin
+        num = (1.0, 1.0, 0.0) if takes_origin else (1.0, 2.0, 1.0)
+        den = (1.0, -p.real, 0.0) if real[g] else (1.0, -2.0 * p.real, p.real * p.real + p.imag * p.imag)
+        sos[si] = num + den
+    sos[0, :3] *= gain
+    return sos
+
+
+def sos_steady_state(sos: np.ndarray) -> np.ndarray:
+    """Transposed-direct-form-II state (n_sections, 2) of a unit step in steady state, as
+    ``scipy.signal.sosfilt_zi``: each section sees the DC gain of the sections before it."""
+    zi = np.zeros((sos.shape[0], 2))
+    scale = 1.0
+    for k, (b0, b1, b2, a0, a1, a2) in enumerate(sos):
+        y = (b0 + b1 + b2) / (a0 + a1 + a2)
+        zi[k] = scale * (y - b0), scale * (b2 - a2 * y)
+        scale *= y
+    return zi
 
 
 def saturate_norm(x: np.ndarray, limit: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -30,7 +75,7 @@ def saturate_norm(x: np.ndarray, limit: float | None) -> tuple[np.ndarray, np.nd
 
 class ButterworthFilter:
     """Butterworth low-pass of order ``order`` and cut-off ``cutoff_hz``, designed with
-    ``scipy.signal.butter(..., output="sos")`` for the sample interval ``dt`` passed to ``step``
+    ``scipy.signal.butter(..., output="sos")`` (closed form, butter_lowpass_sos) for the sample interval ``dt`` passed to ``step``
     (designs cached by dt; on a change of dt the filter restarts at the steady state of its last
     output, so it does not jump).
 
@@ -52,7 +97,7 @@ class ButterworthFilter:
         sos = self._designs.get(key)
         if sos is None:
             fs = 1.0 / dt
-            sos = signal.butter(self.order, self.effective_cutoff_hz(dt), btype="low", fs=fs, output="sos")
+            sos = butter_lowpass_sos(self.order, self.effective_cutoff_hz(dt), fs)
             self._designs[key] = sos
         return sos
 
@@ -67,7 +112,7 @@ class ButterworthFilter:
     def step(self, dt: float, x: np.ndarray) -> np.ndarray:
         sos = self.design(dt)
         if self._zi is None or dt != self._dt:
-            self._zi = signal.sosfilt_zi(sos)[:, :, None] * self._y.reshape(1, 1, -1)
+            self._zi = sos_steady_state(sos)[:, :, None] * self._y.reshape(1, 1, -1)
             self._dt = dt
         y = np.asarray(x, float).reshape(-1)
         zi = self._zi
