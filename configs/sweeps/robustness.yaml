@@ -1,15 +1,15 @@
 # Beyond the paper: how the two paper laws (Case 3 gains) hold up with an imperfect camera.
 # Full grid: bearing noise x dropout x field of view, 3 seeded starts per point (the same starts at
-# every point), the cube, leaders moving at 1 m/s. The camera takes a frame every control step
+# every point), the cube and the pentagon, leaders moving at 1 m/s. The camera takes a frame every control step
 # (1 kHz, the paper's simulation rate; see configs/sweeps/camera_rate.yaml for slower cameras).
-# Cost: 360 runs of 15 s at dt = 1 ms, a few minutes on 2 cores (docs/sweeps.md).
+# Cost: 720 runs of 15 s at dt = 1 ms, a few minutes on 2 cores (docs/sweeps.md).
 name: robustness
 description: success rate and steady bearing error vs bearing noise, dropout and field of view, both paper laws
 seed: 2026
 mode: grid
 starts: 3
 batch_size: 30
-formations: [cube]
+formations: [cube, pentagon]
 laws:
   ndo_backstepping: {k1: 90, k2: 10, r: 100, m1: 5, m2: 2, m3: 2, m4: 2}
   bearing_pd: {kp: 98.7, kd: 87.4}

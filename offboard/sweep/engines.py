@@ -9,6 +9,8 @@ numpy engine (``BATCH_UNSUPPORTED``); the spec loader rejects them with the fiel
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 
 BATCH_LAWS = ("ndo_backstepping", "bearing_pd")
@@ -19,7 +21,7 @@ BATCH_UNSUPPORTED = {"dropout": 0.0, "fov_half_angle_deg": None, "range_m": None
 def batch_available() -> str | None:
     """None if offboard.batch imports, else why not."""
     try:
-        import offboard.batch  # noqa: F401
+        importlib.import_module("offboard.batch")
     except Exception as exc:  # numba missing or broken: say so in the spec error
         return f"{type(exc).__name__}: {exc}"
     return None

@@ -298,7 +298,7 @@ def resolve_formation(name: str, base: Path) -> Path:
 
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and validate a sweep spec; raises ConfigError naming file:line: field."""
-    from ..control import LAWS as CONTROL_LAWS, make_controller  # noqa: F401 (gains checked below)
+    from ..control import EdgeSet, make_controller
     from ..formation_file import load_formation
 
     y = LocatedYaml(path)
@@ -358,7 +358,6 @@ def load_spec(path: str | Path) -> SweepSpec:
         axes = tuple(_axis(y, f"laws.{law}.{g}", g, v, _gain_check, True, mode) for g, v in merged.items())
         for combo in _gain_examples(axes):
             try:
-                from ..control import EdgeSet
                 make_controller(law, EdgeSet.for_agents(formations[0]), combo)
             except ValueError as exc:
                 raise y.error(f"laws.{law}", str(exc)) from None
