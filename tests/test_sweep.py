@@ -154,12 +154,14 @@ def test_progress_and_status_line_off_a_terminal():
     from offboard.sim.progress import Progress, StatusLine
 
     s = io.StringIO()
-    bar = Progress("runs", 1, stream=s)
+    bar = Progress("case3 [bearing_pd]", 1, stream=s)  # brackets are text, not rich markup
     bar.total = 8                      # the callers in offboard/sim reassign total
     for k in range(9):
         bar.update(k)
     assert bar.close() >= 0
-    assert [ln.split(":")[1].split("%")[0].strip() for ln in s.getvalue().splitlines()] == ["25", "50", "75", "100"]
+    lines = s.getvalue().splitlines()
+    assert [ln.split(": ")[1].split("%")[0] for ln in lines] == ["25", "50", "75", "100"]
+    assert all(ln.startswith("case3 [bearing_pd]: ") for ln in lines)
     s = io.StringIO()
     with StatusLine(stream=s) as st:
         st.show(["t = 1.0 s", "  follower 3  err 0.1"], plain="t=1.0 3:e0.10")

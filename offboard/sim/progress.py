@@ -40,7 +40,7 @@ class Progress:
         self._bar: _RichProgress | None = None
         if enabled and self.tty:
             amount = MofNCompleteColumn() if counts else TaskProgressColumn()
-            self._bar = _RichProgress(TextColumn("{task.description:<40}"), BarColumn(bar_width=30), amount,
+            self._bar = _RichProgress(TextColumn("{task.description:<40}", markup=False), BarColumn(bar_width=30), amount,
                                       TimeElapsedColumn(), console=self.console, refresh_per_second=8)
             self._task = self._bar.add_task(label, total=self._total)
             self._bar.start()
@@ -67,7 +67,8 @@ class Progress:
         if frac >= self._next_quarter:
             while frac >= self._next_quarter:
                 self._next_quarter += 0.25
-            self.console.print(f"{self.label}: {100 * frac:.0f}% ({time.perf_counter() - self.start:.1f}s)")
+            self.console.print(f"{self.label}: {100 * frac:.0f}% ({time.perf_counter() - self.start:.1f}s)",
+                               markup=False)
 
     def advance(self, amount: int = 1) -> None:
         self.update(self._done + amount)
