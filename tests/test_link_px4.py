@@ -197,3 +197,23 @@ async def test_two_vehicles_sharing_one_udpin_port(port_plan):
         await client.close()
         for p in peers:
             await p.close()
+
+
+async def test_both_backends_implement_the_one_vehicle_interface():
+    """The daemon flies through offboard.mavlink.vehicle.Vehicle; what differs is a capability."""
+    from offboard.mavlink.mavsdk_backend import MavsdkVehicle
+    from offboard.mavlink.vehicle import Vehicle
+
+    v = await px4.MavlinkVehicle.open("udpin://127.0.0.1:0", 3)
+    try:
+        m = await MavsdkVehicle.open("udpin://0.0.0.0:14540", 3)  # nothing opened before connect()
+        for x in (v, m):
+            assert isinstance(x, Vehicle) and x.target_system == 3
+            assert x.attitude is x.state.attitude_history  # the one attitude history
+        assert (v.supports_position_setpoints, m.supports_position_setpoints) == (True, False)
+        assert "sysid 3" in v.description and "MAVSDK" in m.description
+        with pytest.raises(Exception, match="no raw setpoint stream"):
+            m.send_setpoint(None)
+    finally:
+        await v.aclose()
+    assert v.link.closed  # it owned its link
