@@ -146,28 +146,45 @@ FAULTS = ([("frame", r) for r in FRAME_FAULTS] + [("bearing", r) for r in BEARIN
           + [("bearing", "bad_covariance")] * 3)
 
 
+T_NOW, T_STALE, T_FUTURE = b"1000000000.0", b"999999995.0", b"1000000005.0"  # stamps in the templates
+
+
+def flood_pool(rng, observer: int, neighbours: list[int], size: int = 4096):
+    """``size`` pre-encoded invalid datagrams cycling over FAULTS, stamped with the placeholders
+    T_NOW / T_STALE / T_FUTURE (replaced at send time: the sender costs a few µs per datagram)."""
+    pool = []
+    for k in range(size):
+        data, what = garbage(rng, observer, neighbours, 1e9, kind=k)
+        pool.append((data, {f"{lv}.{r}": c for (lv, r), c in what.items()}))
+    return pool
+
+
 def run_sender(host: str, port: int, n: int, rate: float, observer: int, neighbours: list[int], seed: int) -> dict:
     """Send ``n`` invalid datagrams at ``rate`` per second (in 10 ms batches); returns what was sent."""
     rng = np.random.default_rng(seed)
+    pool = flood_pool(rng, observer, neighbours)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
     sent: Counter = Counter()
+    oversize = b" " * 65001
     t0 = time.time()
     cpu0 = time.process_time()
     k = 0
     while k < n:
         due = min(n, int((time.time() - t0) * rate) + 1)
         now = time.time()
+        stamps = (repr(now).encode(), repr(now - 5.0).encode(), repr(now + 5.0).encode())
         while k < due:
             if k % 1000 == 999:
-                data, what = b" " * 65001, {("frame", "oversize"): 1}
+                data, what = oversize, {"frame.oversize": 1}
             else:
-                data, what = garbage(rng, observer, neighbours, now, kind=k)
+                data, what = pool[k % len(pool)]
+                data = data.replace(T_NOW, stamps[0]).replace(T_STALE, stamps[1]).replace(T_FUTURE, stamps[2])
             try:
                 sock.sendto(data, (host, port))
             except OSError:
                 sent["send_error"] += 1
-            sent.update({f"{lv}.{r}": c for (lv, r), c in what.items()})
+            sent.update(what)
             k += 1
         time.sleep(max(0.0, t0 + k / rate - time.time()) if k < n else 0.0)
     wall = time.time() - t0
@@ -378,11 +395,13 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
             for p in procs:
                 if p.poll() is None:
                     p.send_signal(2)  # SIGINT: the daemon's on-stop action, summary line
+            t_end = time.time() + 30.0  # the simulator must keep running while they stop (same loop)
+            while any(p.poll() is None for p in procs) and time.time() < t_end:
+                await asyncio.sleep(0.1)
             for p in procs:
-                try:
-                    p.wait(30)
-                except subprocess.TimeoutExpired:
+                if p.poll() is None:
                     p.kill()
+                    p.wait()
             errs = [p.stderr.read()[-2000:] for p in procs]
     out["exit_codes"] = [p.returncode for p in procs]
     if any(out["exit_codes"]):
