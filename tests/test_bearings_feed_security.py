@@ -57,7 +57,7 @@ def sender(host="127.0.0.1") -> socket.socket:
 async def test_binds_to_loopback_by_default():
     async with UdpBearingSource(port=0) as src:
         assert src._sock.getsockname()[0] == "127.0.0.1"
-    assert BearingFeedSecurity().bind == "127.0.0.1"
+    assert BearingFeedSecurity().host == "127.0.0.1"
 
 
 async def test_only_allowed_senders_are_heard():
@@ -93,8 +93,8 @@ def test_key_file_must_be_owner_only(tmp_path):
 
 
 @pytest.mark.parametrize("kw,field", [
-    (dict(bind="localhost"), "bearings.bind"),
-    (dict(bind="10.0.0.300"), "bearings.bind"),
+    (dict(host="localhost"), "bearings.host"),
+    (dict(host="10.0.0.300"), "bearings.host"),
     (dict(allowed_senders="10.0.0.1"), "bearings.allowed_senders"),
     (dict(allowed_senders=("10.0.0.1", "camera")), r"bearings.allowed_senders\[1\]"),
     (dict(require_auth=True), "bearings.require_auth"),
@@ -109,7 +109,7 @@ def test_security_settings_name_the_bad_field(kw, field):
 
 
 def test_security_from_yaml_keys():
-    sec = BearingFeedSecurity.from_dict({"bind": "0.0.0.0", "allowed_senders": ["192.168.1.20"], "key_file": "/k",
+    sec = BearingFeedSecurity.from_dict({"host": "0.0.0.0", "allowed_senders": ["192.168.1.20"], "key_file": "/k",
                                          "require_auth": True, "replay_window_s": 1.0})
     assert sec.allowed_senders == ("192.168.1.20",) and sec.require_auth
     with pytest.raises(ValueError, match="bearings.allowed_sender: unknown key"):

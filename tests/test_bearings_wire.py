@@ -190,3 +190,30 @@ async def test_udp_source_drops_oldest_when_consumer_is_slow_and_ends_on_close()
     got = [frame[0].timestamp async for frame in src]
     assert got == [6.0, 7.0, 8.0, 9.0]
     assert src.stats["overflow"] == 6
+
+
+def test_rejected_frames_never_advance_the_books_ordering():
+    """Issue 11: real bearings were dropped as out_of_order behind accepted garbage. Garbage
+    stamped just ahead (within max_future_s) with a non-PSD covariance, a non-boolean predicted,
+    a duplicate pair or a wrong observer must leave the book's ordering where it was."""
+    book = BearingBook(1, [2, 3], max_age_s=0.5, max_future_s=0.05)
+    now = 100.0
+    lim = dict(observer=1, neighbours=[2, 3], now=now, max_age_s=0.5, max_future_s=0.05)
+    garbage = [
+        _frame({"id": 2, "u": [1, 0, 0], "cov": [[-1, 0], [0, -1]]}, t=now + 0.04),
+        _frame({"id": 2, "u": [1, 0, 0], "predicted": "yes"}, t=now + 0.04),
+        _frame({"id": 2, "u": [1, 0, 0]}, {"id": 2, "u": [0, 1, 0]}, t=now + 0.04),
+        _frame({"id": 2, "u": [1, 0, 0]}, t=now + 0.04, vehicle=3),
+    ]
+    for data in garbage:
+        try:
+            wf = decode_frame(data, **lim)
+        except WireError:
+            continue
+        assert wf.measurements == []
+        book.ingest(wf.measurements, now)
+    real = decode_frame(_frame({"id": 2, "u": [0.0, 0.0, 1.0]}, {"id": 3, "u": [0.0, 1.0, 0.0]}, t=now), **lim)
+    rep = book.ingest(real.measurements, now)
+    assert rep.accepted == 2 and rep.dropped == {}
+    snap = book.snapshot(now)
+    assert snap.valid.all() and np.allclose(snap.g, [[0, 0, 1], [0, 1, 0]])

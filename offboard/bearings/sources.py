@@ -60,9 +60,9 @@ class KeyFileError(ValueError):
 class BearingFeedSecurity:
     """Network settings of one bearing feed (drone config section ``bearings``).
 
-    ``bind``: local address (loopback by default: only this machine can send);
+    ``host``: local address to bind (loopback by default: only this machine can send);
     ``allowed_senders``: source addresses or networks ("192.168.1.20", "10.0.0.0/24") allowed to
-    send, empty = any that can reach ``bind``; ``key_file``: file holding this drone's HMAC key
+    send, empty = any that can reach ``host``; ``key_file``: file holding this drone's HMAC key
     (hex, >= 16 bytes, permissions 0600 or stricter); ``require_auth``: reject unauthenticated
     frames (needs ``key_file``); ``replay_window_s``: an authenticated frame's ``t`` must be
     within this of the receive time, and its ``seq`` newer than the last accepted from its sender.
@@ -74,7 +74,7 @@ class BearingFeedSecurity:
     real camera's frames need.
     """
 
-    bind: str = "127.0.0.1"
+    host: str = "127.0.0.1"
     allowed_senders: tuple = ()
     key_file: str | None = None
     require_auth: bool = False
@@ -82,16 +82,19 @@ class BearingFeedSecurity:
     sender_rate_hz: float = 300.0
     unproven_rate_hz: float = 600.0
 
+    KEYS = ("host", "allowed_senders", "key_file", "require_auth", "replay_window_s", "sender_rate_hz",
+            "unproven_rate_hz")
+
     def __post_init__(self):
         def bad(field: str, why: str):
             raise ValueError(f"bearings.{field}: {why}")
 
-        if not isinstance(self.bind, str):
-            bad("bind", f"must be an IP address, got {self.bind!r}")
+        if not isinstance(self.host, str):
+            bad("host", f"must be an IP address, got {self.host!r}")
         try:
-            ipaddress.ip_address(self.bind)
+            ipaddress.ip_address(self.host)
         except ValueError:
-            bad("bind", f"must be an IP address (127.0.0.1, 0.0.0.0, a local interface), got {self.bind!r}")
+            bad("host", f"must be an IP address to bind (127.0.0.1, 0.0.0.0, a local interface), got {self.host!r}")
         senders = self.allowed_senders
         if isinstance(senders, str) or not isinstance(senders, (tuple, list)):
             bad("allowed_senders", f"must be a list of addresses or networks, got {senders!r}")
@@ -114,13 +117,12 @@ class BearingFeedSecurity:
 
     @classmethod
     def from_dict(cls, d: dict) -> "BearingFeedSecurity":
-        """From the YAML keys (``bind``, ``allowed_senders``, ``key_file``, ``require_auth``,
-        ``replay_window_s``); an unknown key is an error naming it."""
-        known = {"bind", "allowed_senders", "key_file", "require_auth", "replay_window_s", "sender_rate_hz",
-                 "unproven_rate_hz"}
+        """From the drone config's ``bearings`` keys in ``KEYS`` (``host``, ``allowed_senders``,
+        ``key_file``, ``require_auth``, ``replay_window_s``, ``sender_rate_hz``,
+        ``unproven_rate_hz``); any other key is an error naming it."""
         for k in d:
-            if k not in known:
-                raise ValueError(f"bearings.{k}: unknown key (expected one of {sorted(known)})")
+            if k not in cls.KEYS:
+                raise ValueError(f"bearings.{k}: unknown key (expected one of {sorted(cls.KEYS)})")
         return cls(**d)
 
     def load_key(self) -> bytes | None:
@@ -256,7 +258,7 @@ class _Budget:
 
 class UdpBearingSource:
     """Wire-format datagrams (docs/bearings.md) on ``bind_host:port`` (``bind_host`` None:
-    ``security.bind``, loopback by default; port 0: any free port, read ``port`` after ``start``).
+    ``security.host``, loopback by default; port 0: any free port, read ``port`` after ``start``).
 
     ``observer_id``: keep only this observer's frames ("wrong_observer"); ``neighbours``: reject
     bearings to other ids ("unknown_neighbour"); ``max_age_s`` / ``max_future_s``: reject stale /
@@ -276,7 +278,7 @@ class UdpBearingSource:
                  unit_tol: float = 1e-3, security: BearingFeedSecurity | None = None, queue_size: int = 64,
                  clock=time.time):
         self.security = security or BearingFeedSecurity()
-        self.bind_host = bind_host if bind_host is not None else self.security.bind
+        self.bind_host = bind_host if bind_host is not None else self.security.host
         self._port = int(port)
         self.observer_id = observer_id
         self.neighbours = None if neighbours is None else tuple(int(a) for a in neighbours)
@@ -303,12 +305,12 @@ class UdpBearingSource:
     @classmethod
     def for_drone(cls, cfg, security: BearingFeedSecurity | None = None) -> "UdpBearingSource":
         """The feed of one drone config: its port, observer id, neighbours and the book's limits.
-        ``security`` defaults to ``cfg.bearings.security`` when the config has one."""
+        ``security``: default ``cfg.bearings.security`` when the config has one, else the
+        config's ``bearings.host`` with no allow-list and no key."""
         b = cfg.bearings
-        sec = security or getattr(b, "security", None) or BearingFeedSecurity()
-        host = getattr(b, "host", None)
-        return cls(host if host is not None else sec.bind, b.port, observer_id=cfg.vehicle.id,
-                   neighbours=cfg.neighbours, max_age_s=b.max_age_s, max_future_s=b.max_future_s, security=sec)
+        sec = security or getattr(b, "security", None) or BearingFeedSecurity(host=b.host)
+        return cls(sec.host, b.port, observer_id=cfg.vehicle.id, neighbours=cfg.neighbours,
+                   max_age_s=b.max_age_s, max_future_s=b.max_future_s, security=sec)
 
     @property
     def port(self) -> int:
