@@ -129,7 +129,8 @@ async def test_authenticated_feed_rejects_and_counts_unsigned_wrong_key_and_repl
             AUTH_MAGIC + b"short",                               # truncated tag
             sign(KEY, frame(now, seq=None)),                     # no seq: cannot be replay-checked
             sign(KEY, frame(now, seq=13, vehicle=2)),            # valid signature, invalid frame
-            good,                                                # accepted (seq 10: 13 did not advance it)
+            sign(KEY, encode(1, now, "ned", [2], [[2.0, 0, 0]], seq=14)),  # every bearing invalid (emptied)
+            good,                                                # accepted (seq 10: 13, 14 did not advance it)
             good,                                                # the same datagram again: replayed
             sign(KEY, frame(now, seq=9)),                        # older counter: replayed
             sign(KEY, frame(now - 5.0, seq=20)),                 # outside the replay window
@@ -141,6 +142,7 @@ async def test_authenticated_feed_rejects_and_counts_unsigned_wrong_key_and_repl
         assert src.rejected_frames == {"unauthenticated": 1, "bad_signature": 3, "replayed": 4,
                                        "wrong_observer": 1}, src.rejected_frames
         assert src.stats["frames"] == 2 and len(frames_queued(src)) == 2
+        assert src.stats["emptied"] == 1 and src.rejected_bearings == {"non_unit": 1}
         tx.close()
 
 

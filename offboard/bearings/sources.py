@@ -472,7 +472,7 @@ class UdpBearingSource:
             return self._reject(exc.reason, addr, str(exc))
         except Exception as exc:  # never let one datagram stop the feed
             return self._reject("bad_json", addr, f"undecodable ({type(exc).__name__}: {exc})")
-        if signed:  # replay: only an authenticated, valid frame may advance the sender's counter
+        if signed:  # replay check (the counter advances below, only for a frame that is queued)
             last = self._last_seq.get(addr[0])
             if wf.seq is None:
                 return self._reject("replayed", addr, "authenticated frame without seq")
@@ -481,10 +481,6 @@ class UdpBearingSource:
             if abs(now - wf.t) > self.security.replay_window_s:
                 return self._reject("replayed", addr, f"t is {now - wf.t:.3f} s from now "
                                                       f"(window {self.security.replay_window_s} s)")
-            self._last_seq[addr[0]] = wf.seq
-            self._last_seq.move_to_end(addr[0])
-            if len(self._last_seq) > MAX_SENDERS:
-                self._last_seq.popitem(last=False)
         for r in wf.rejected:
             self.rejected_bearings[r.reason] += 1
         if wf.rejected:
@@ -492,6 +488,11 @@ class UdpBearingSource:
             if not wf.measurements:
                 self.stats["emptied"] += 1  # nothing valid in it: it never reaches the queue
                 return
+        if signed:  # only a frame that is queued advances its sender's counter
+            self._last_seq[addr[0]] = wf.seq
+            self._last_seq.move_to_end(addr[0])
+            if len(self._last_seq) > MAX_SENDERS:
+                self._last_seq.popitem(last=False)
         self._budget.prove(sender, now)
         if self._sock is not None and sender not in self._lanes and hasattr(socket, "SO_REUSEPORT"):
             self._open_lane(sender)
