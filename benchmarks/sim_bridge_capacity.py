@@ -159,15 +159,107 @@ def trial(n: int, seconds: float, camera: bool, pin: bool) -> dict:
         proc.wait(timeout=30)
 
 
+# ------------------------------------------------------------------ sections: where the CPU goes
+
+SECTIONS = ("physics", "codec encode", "codec decode", "setpoint handling", "telemetry assembly",
+            "socket send", "link receive")
+
+
+class SectionTimer:
+    """Exclusive thread-CPU time per section: the named functions are wrapped (benchmark only) and
+    a nested wrapped call's time goes to its own section, not its caller's. The wrappers' own
+    cost (calibrated per call at start) is reported, not hidden; what no section claims (the event
+    loop, recvfrom, vehicle timers, the truth link's send) is "rest"."""
+
+    def __init__(self):
+        self.cpu = dict.fromkeys(SECTIONS, 0.0)
+        self.calls = 0
+        self._stack: list[float] = []  # per open call: CPU of the nested wrapped calls
+        self._undo: list[tuple] = []
+        self.per_call = self._calibrate()
+
+    def _wrapper(self, fn, section: str):
+        clock, stack, cpu = time.thread_time, self._stack, self.cpu
+
+        def timed(*args, **kwargs):
+            stack.append(0.0)
+            c0 = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                dt = clock() - c0
+                inner = stack.pop()
+                cpu[section] += dt - inner
+                if stack:
+                    stack[-1] += dt
+                self.calls += 1
+        return timed
+
+    def _calibrate(self, n: int = 20000) -> float:
+        def noop():
+            return None
+        timed = self._wrapper(noop, "physics")
+        c0 = time.thread_time()
+        for _ in range(n):
+            noop()
+        c1 = time.thread_time()
+        for _ in range(n):
+            timed()
+        c2 = time.thread_time()
+        self.cpu["physics"] = 0.0
+        self.calls = 0
+        return max(0.0, ((c2 - c1) - (c1 - c0)) / n)
+
+    def wrap(self, owner, name: str, section: str) -> None:
+        fn = getattr(owner, name)
+        self._undo.append((owner, name, owner.__dict__[name] if isinstance(owner, type) else fn))
+        setattr(owner, name, self._wrapper(fn, section))
+
+    def install(self, sim) -> None:
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        import sim_bridge.dispatch
+        import sim_bridge.framing
+        import sim_bridge.links
+        import sim_bridge.server
+        import sim_bridge.telemetry
+        for owner, name in ((type(sim.fleet), "step"), (type(sim.fleet), "command_rows"),
+                            (type(sim.parts.delay), "due_arrays"), (type(sim.parts.estimator), "estimate")):
+            self.wrap(owner, name, "physics")
+        self.wrap(sim_bridge.telemetry, "fill", "codec encode")  # payload records from the state
+        self.wrap(sim_bridge.framing.FrameEncoder, "frames", "codec encode")  # header, truncation, CRC
+        self.wrap(sim_bridge.links, "decode_set_position_target_local_ned", "codec decode")
+        self.wrap(mavlink2.MAVLink, "decode", "codec decode")
+        self.wrap(mavlink2.MAVLink, "parse_buffer", "codec decode")
+        self.wrap(sim_bridge.dispatch.Dispatcher, "handle_setpoint", "setpoint handling")
+        self.wrap(sim_bridge.telemetry.StreamSchedule, "due", "telemetry assembly")
+        self.wrap(sim_bridge.server, "send_streams", "telemetry assembly")
+        self.wrap(sim_bridge.links.Link, "send_frames", "telemetry assembly")
+        self.wrap(sim_bridge.links.Link, "_send_datagram", "socket send")  # asyncio transport + sendto
+        self.wrap(sim_bridge.links.Link, "datagram_received", "link receive")
+
+    def uninstall(self) -> None:
+        for owner, name, orig in reversed(self._undo):
+            setattr(owner, name, orig)
+        self._undo = []
+
+    def reset(self) -> None:
+        for k in self.cpu:  # in place: the wrappers hold this dict
+            self.cpu[k] = 0.0
+        self.calls = 0
+
+
 # ------------------------------------------------------------------ lockstep: CPU per sim second
 
-async def lockstep(n: int, sim_seconds: float, camera: bool, drain: bool = False, truth_link: bool = True) -> dict:
+async def lockstep(n: int, sim_seconds: float, camera: bool, drain: bool = False, truth_link: bool = True,
+                   sections: bool = False) -> dict:
     """CPU time one process needs per sim second, independent of other load on the machine: the
     simulator's clock task is replaced by stepping it here, with real UDP in and out. Every 5th step
     (50 Hz of sim time) each vehicle gets one setpoint datagram; the loop then delivers them before
     the next step. The cost of *generating* the setpoints is measured and subtracted. The telemetry
     goes to bound sockets nobody reads (``drain``: this process's loop reads it, as before 2026-12-14,
-    which adds the clients' receive cost to the figure)."""
+    which adds the clients' receive cost to the figure). ``sections``: the CPU split by
+    SectionTimer (a second, instrumented run; its total is a little above the plain run's)."""
     from pymavlink.dialects.v20 import common as mavlink2
 
     from offboard.ports import udp_port_free
@@ -201,6 +293,9 @@ async def lockstep(n: int, sim_seconds: float, camera: bool, drain: bool = False
     sim = SimBridge(f, None, pp, speed=1.0, camera=camera, truth_link=truth_link)
     await sim.start()
     sim._task.cancel()  # we drive the clock
+    timer = SectionTimer() if sections else None
+    if timer is not None:
+        timer.install(sim)
     steps_per_sp = max(1, round(250 / 50))
     gen_cpu = 0.0
 
@@ -228,16 +323,25 @@ async def lockstep(n: int, sim_seconds: float, camera: bool, drain: bool = False
         await run(int(1.5 * 250), send_cmds=True)  # proof of life, then OFFBOARD + arm
         await run(250)
         gen_cpu = 0.0
+        if timer is not None:
+            timer.reset()
         t0, c0, sp0 = sim.t, time.process_time(), sum(c["setpoints"] for c in sim.counters)
         sent0 = sum(c["sent"] for c in sim.counters)
         await run(int(sim_seconds * 250))
         cpu = time.process_time() - c0 - gen_cpu
         dt = sim.t - t0
-        return {"n": n, "sim_s": dt, "cpu_s": cpu, "core_per_s": cpu / dt,
+        split = None
+        if timer is not None:
+            split = {k: v / dt for k, v in timer.cpu.items()}
+            split["instrumentation"] = timer.calls * timer.per_call / dt
+            split["rest"] = cpu / dt - sum(split.values())
+        return {"n": n, "sim_s": dt, "cpu_s": cpu, "core_per_s": cpu / dt, "sections": split,
                 "offboard": sum(sim.mode(k) == "OFFBOARD" for k in range(n)),
                 "setpoints_per_s": (sum(c["setpoints"] for c in sim.counters) - sp0) / dt,
                 "messages_per_s": (sum(c["sent"] for c in sim.counters) - sent0) / dt}
     finally:
+        if timer is not None:
+            timer.uninstall()
         await sim.stop()
         for tr in sinks:
             tr.close()
@@ -265,6 +369,8 @@ def main() -> int:
     ap.add_argument("--wall", action="store_true", help="wall-clock trials with a load process (idle machine only)")
     ap.add_argument("--drain", action="store_true", help="lockstep: read the telemetry in this process "
                     "(counts the clients' receive cost too; the method of the first measurements)")
+    ap.add_argument("--no-sections", action="store_true", help="lockstep: skip the instrumented run that splits "
+                    "the CPU into physics, codec encode/decode, setpoint handling, telemetry assembly, socket I/O")
     a = ap.parse_args()
     counts = [int(x) for x in a.counts.split(",")]
     if a.serve:
@@ -292,6 +398,7 @@ def main() -> int:
           f"telemetry {'drained in-process' if a.drain else 'not read'}, "
           f"truth link {'off' if a.no_truth_link else 'on'}")
     print(f"{'N':>5} {'core/s':>7} {'offboard':>8} {'tx msg/s':>9} {'rx sp/s':>8}  fits one core (<= 0.9)")
+    splits = []
     for n in counts:
         r = asyncio.run(lockstep(n, a.seconds, a.camera, a.drain, not a.no_truth_link))
         ok = r["core_per_s"] <= 0.9 and r["offboard"] == n
@@ -299,7 +406,19 @@ def main() -> int:
               f"{r['setpoints_per_s']:>8.0f}  {'yes' if ok else 'NO'}", flush=True)
         if ok:
             best = max(best, n)
+        if not a.no_sections:
+            splits.append((n, asyncio.run(lockstep(n, a.seconds, a.camera, a.drain, not a.no_truth_link,
+                                                   sections=True))))
     print(f"capacity: {best} vehicles in real time on one core (<= 0.9 core per sim second)")
+    if splits:
+        cols = list(SECTIONS) + ["instrumentation", "rest"]
+        print("\nwhere the CPU goes (core per sim second, exclusive thread CPU per section; instrumented run):")
+        print(f"{'N':>5} {'total':>6} " + " ".join(f"{c:>{max(8, len(c))}}" for c in cols) + "  codec share")
+        for n, r in splits:
+            sp = r["sections"]
+            codec = sp["codec encode"] + sp["codec decode"]
+            print(f"{n:>5} {r['core_per_s']:>6.3f} " + " ".join(f"{sp[c]:>{max(8, len(c))}.3f}" for c in cols)
+                  + f"  {100 * codec / r['core_per_s']:>5.1f} %")
     return 0
 
 
