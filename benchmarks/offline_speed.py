@@ -152,9 +152,10 @@ class Case:
         return time.perf_counter() - t
 
     def c(self, dt, duration, progress=None, parallel=None, log_interval=0.01):
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         res = batch.simulate(self.f, self.plant, self._ctrl(), self.edges, self.lv, self.p0, dt=dt,
                              duration=duration, log_interval=log_interval, progress=progress, parallel=parallel)
+        self.last_cpu = time.process_time() - cpu   # CPU seconds of every thread of this process
         return time.perf_counter() - t, res
 
 
@@ -260,15 +261,19 @@ def main(argv=None):
         twall, res = mc.c(dt, T, tracked(prog, "batch 1,000 Monte-Carlo runs"), log_interval=0.1)
     final = res.bearing_error[-1]
     undisturbed = res.bearing_error[min(np.searchsorted(res.t, spec.t0 - 1e-9), res.t.size - 1)]
-    out["monte_carlo"] = {"runs": spec.runs, "duration": T, "dt": dt, "wall_s": twall,
+    out["monte_carlo"] = {"runs": spec.runs, "duration": T, "dt": dt, "wall_s": twall, "cpu_s": mc.last_cpu,
                           "plain_projected_wall_s": ta * T / (0.2 * q),
-                          "converged_before_disturbance_lt_0.01": float(np.mean(undisturbed < 1e-2)),
+                          "before_disturbance_lt_0.05": float(np.mean(undisturbed < 5e-2)),
+                          "before_disturbance_median": float(np.median(undisturbed)),
+                          "final_lt_0.05": float(np.mean(final < 5e-2)),
                           "final_bearing_error_median": float(np.median(final)),
                           "final_bearing_error_p95": float(np.percentile(final, 95)),
                           "min_distance_min": float(res.min_distance.min()), "spec": spec.__dict__}
     row(f"Monte-Carlo 1,000 runs x {T:g} s dt {dt:g}", spec.runs * 0.2 * q / ta, None, spec.runs * T / twall,
-        f"wall {twall:.1f} s (target <= 120 s); plain projected {ta * T / (0.2 * q):.0f} s")
-    console.print(f"  converged before the disturbance (< 0.01): {100 * out['monte_carlo']['converged_before_disturbance_lt_0.01']:.1f} %, "
+        f"wall {twall:.1f} s (target <= 120 s), CPU {mc.last_cpu:.1f} s over {numba.get_num_threads()} threads; "
+        f"plain projected {ta * T / (0.2 * q):.0f} s")
+    console.print(f"  bearing error < 0.05 (noise floor ~0.02) before the disturbance: "
+                  f"{100 * out['monte_carlo']['before_disturbance_lt_0.05']:.1f} %, at the end {100 * np.mean(final < 5e-2):.1f} %, "
                   f"final bearing error median {np.median(final):.3g}, p95 {np.percentile(final, 95):.3g}")
 
     # 5: growth with agents (1 run, knn formations, dt 1e-3)
@@ -279,7 +284,7 @@ def main(argv=None):
         for n in ns:
             case = knn_case(n)
             m = case.edges.m
-            Tc = max(0.2, 2.0 * q * 100 / n)
+            Tc = round(max(0.2, 2.0 * q * 100 / n), 2)
             tc = min(case.c(1e-3, Tc, parallel=False, log_interval=0.1)[0] for _ in range(2))
             steps = Tc / 1e-3
             Ta = 0.05 if n >= 300 else 0.2
@@ -308,7 +313,7 @@ def main(argv=None):
         task = prog.add_task("growth vs runs", total=len(Bs))
         for B in Bs:
             _, case = cube_case(B)
-            Tc = max(0.5, 20.0 * q / B ** 0.5)
+            Tc = round(max(0.5, 20.0 * q / B ** 0.5), 2)
             ts = case.c(1e-3, Tc, parallel=False, log_interval=0.1)[0]
             tp = case.c(1e-3, Tc, parallel=True, log_interval=0.1)[0] if B > 1 else ts
             Ta = 0.2 * q

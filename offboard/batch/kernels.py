@@ -10,9 +10,12 @@ numpy path (offboard/sim/simulator.py + offboard/control/), validated against it
 - plants (core/plants.py): a = b(u) + f(t, p, v) + d(t), fixed-step RK4 with the input held;
 - leaders on v0(t) in closed form (core/motion.py); peak |u| and minimum distance per group.
 
-One difference by design: the observer's sub-step count is chosen per run (the numpy path takes
-the maximum over the whole batch, so one stiff run refines every other run's observer). With one
-sub-step everywhere -- every run this project simulates at dt <= 1 ms -- the two agree.
+Two differences by design. The observer's sub-step count is chosen per run (the numpy path takes
+the maximum over the whole batch, so one stiff run refines every other run's observer); a run
+alone, or a batch whose runs need the same count, agrees. Arithmetic is compiled with fastmath
+flags that allow FMA contraction, reciprocals and reordered sums (not nnan/ninf): results differ
+from numpy in the last bits, amplified only where the closed loop itself is unstable.
+The minimum distance is exact over all pairs but found by a sweep along x (``_min_distance``).
 
 Layout: ``advance`` runs control steps ``k0 .. k1-1`` (and logs) for every run, runs in parallel
 (``prange``) when compiled with ``parallel=True``; each run's state lives in the arrays passed in,
@@ -195,7 +198,7 @@ def _observer(vh, E, v, uo, gains):
 
 
 @njit(cache=True, fastmath=FAST)
-def _min_distance(p, labels, order, cur, G, bad, best):
+def _min_distance(p, labels, order, cur, G, bad, best, xs, ls):
     """Per-group min over agent pairs of |p_i - p_j| (``cur`` (G,) updated, NaN runs keep theirs).
 
     Sweep along axis 0 in the persistent ``order`` (insertion-sorted: nearly sorted from the last
@@ -223,24 +226,30 @@ def _min_distance(p, labels, order, cur, G, bad, best):
     for g in range(G):
         if not bad[g] and cur[g] > cutoff:
             cutoff = cur[g]
-    best[:] = math.inf
-    for ii in range(n):
+    for ii in range(n):               # coordinates in sorted order: the sweep reads them in sequence
         i = order[ii]
-        if bad[labels[i]]:
+        ls[ii] = labels[i]
+        for a in range(d):
+            xs[a, ii] = p[i, a]
+    best[:] = math.inf                # squared distances: sqrt is monotone, so min(sqrt) = sqrt(min)
+    for ii in range(n):
+        li = ls[ii]
+        if bad[li]:
             continue
+        bi = best[li]
         for jj in range(ii + 1, n):
-            j = order[jj]
-            if not (p[j, 0] - p[i, 0] < cutoff):
+            if not (xs[0, jj] - xs[0, ii] < cutoff):
                 break
-            if labels[j] != labels[i]:
+            if ls[jj] != li:
                 continue
-            s = 0.0
+            s = 0.0                   # branch-free body: a mispredicted test cost more than the sum
             for a in range(d):
-                e = p[i, a] - p[j, a]
+                e = xs[a, ii] - xs[a, jj]
                 s += e * e
-            dist = math.sqrt(s)
-            if dist < best[labels[i]]:
-                best[labels[i]] = dist
+            bi = min(bi, s)
+        best[li] = bi
+    for g in range(G):
+        best[g] = math.sqrt(best[g])
     for g in range(G):
         if not bad[g] and best[g] < cur[g]:
             cur[g] = best[g]
@@ -266,6 +275,8 @@ def _run(b, k0, k1, n_ctrl, n_sub, Tc, dt, log_every,
     row_u = np.empty(d)
     gbad = np.empty(G, np.bool_)
     gbest = np.empty(G)
+    xsort = np.empty((d, n))
+    lsort = np.empty(n, np.int64)
     order_b, mind_b, vh_b, E_b, vf_b = order[b], mind[b], vh[b], E[b], vf[b]
     nz = np.zeros(d)
     changed = np.empty(nf, np.bool_)
@@ -295,7 +306,7 @@ def _run(b, k0, k1, n_ctrl, n_sub, Tc, dt, log_every,
             for q in range(nf):
                 p[fidx[q], a] = pf[b, q, a]
                 v[fidx[q], a] = vf[b, q, a]
-        _min_distance(p, labels, order_b, mind_b, G, gbad, gbest)
+        _min_distance(p, labels, order_b, mind_b, G, gbad, gbest, xsort, lsort)
         if k < n_ctrl:
             # measured bearings (+ noise), sanitised
             for m in range(M):
