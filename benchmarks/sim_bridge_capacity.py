@@ -14,7 +14,11 @@ processes steal the core, so the script also reports the CPU time the server nee
 second ("core/s"); the CPU capacity is the largest N needing <= 0.9 core (10 % headroom). Ports: N >= 40 overlaps PX4's
 14540+k / 14580+k ranges, so the trial uses offboard.core.ports.CustomPortPlan with separate bases.
 
-    python benchmarks/sim_bridge_capacity.py [--counts 50,100,150,200,250] [--seconds 8]
+After the table, a second instrumented run per N splits the CPU into sections (SectionTimer):
+physics, the MAVLink codec (encode: payload records and frame bytes/CRC; decode: the setpoint
+fast path and pymavlink), setpoint handling, telemetry assembly, socket send, link receive, rest.
+
+    python benchmarks/sim_bridge_capacity.py [--counts 50,100,150,200,250] [--seconds 8] [--no-sections]
 """
 
 from __future__ import annotations
@@ -31,6 +35,9 @@ import time
 os.environ.setdefault("MAVLINK20", "1")
 
 import numpy as np
+
+
+MAX_VEHICLES = 255  # MAVLink system ids are one byte; vehicle k is system k + 1
 
 
 def grid_formation(n: int):
@@ -373,6 +380,12 @@ def main() -> int:
                     "the CPU into physics, codec encode/decode, setpoint handling, telemetry assembly, socket I/O")
     a = ap.parse_args()
     counts = [int(x) for x in a.counts.split(",")]
+    too_many = [n for n in counts if n > MAX_VEHICLES]
+    if too_many:
+        print(f"N = {', '.join(map(str, too_many))}: skipped: one simulator process speaks MAVLink for "
+              f"system ids 1..{MAX_VEHICLES} (8-bit), so it serves at most {MAX_VEHICLES} vehicles; "
+              "more need a second process (and a second core)")
+        counts = [n for n in counts if n <= MAX_VEHICLES]
     if a.serve:
         asyncio.run(serve(a.serve, a.offset, a.seconds, a.warmup, a.camera))
         return 0

@@ -136,10 +136,14 @@ class Link(asyncio.DatagramProtocol):
         sequence and send them batched exactly as ``write`` + ``flush`` would."""
         mav = self.mav
         n = len(frames)
+        data = b"".join(frames)
         mav.seq = (mav.seq + n) % 256
         mav.total_packets_sent += n
-        mav.total_bytes_sent += sum(map(len, frames))
+        mav.total_bytes_sent += len(data)
         self.counters["sent"] += n
+        if len(data) <= MAX_DATAGRAM:  # the common case: a tick's frames for this link fit one datagram
+            self._send_datagram(data)
+            return
         parts: list[bytes] = []
         size = 0
         for f in frames:
