@@ -18,7 +18,8 @@ drops, queue overflow, any bearing the book dropped), and the follower's motion 
 RMS and max distance from the window's median position, the shift of that median between the
 windows, and the formation's truth bearing error (median per window).
 
-    python benchmarks/bearing_flood.py [--datagrams 1000000] [--rate-x 100] [--settle 20] [--json out.json]
+    python benchmarks/bearing_flood.py [--datagrams 1000000] [--rate-x 100] [--settle 30] [--json out.json]
+    python benchmarks/bearing_flood.py --costs    (the feed's CPU per datagram by path, no flight)
     python benchmarks/bearing_flood.py --sender HOST PORT N RATE OBSERVER NEIGHBOURS SEED   (the flood process)
 """
 
@@ -446,13 +447,64 @@ def report(out: dict) -> str:
     return "\n".join(lines)
 
 
+def feed_costs(n: int = 3000, repeats: int = 5) -> dict:
+    """CPU per datagram through ``UdpBearingSource.datagram`` (process time, best of ``repeats``;
+    no socket): the flood mix validated, the flood dropped by the budget, a valid 3-bearing frame
+    plain and authenticated, a wrong-key frame. Budgets lifted where the path is not the budget."""
+    import tempfile
+
+    from offboard.bearings.sources import BearingFeedSecurity, UdpBearingSource, sign
+    from offboard.core.bearing_wire import encode
+
+    now = time.time()
+    key = bytes(range(32))
+    kf = Path(tempfile.mkdtemp()) / "k.key"
+    kf.write_text(key.hex())
+    os.chmod(kf, 0o600)
+    open_budget = dict(unproven_rate_hz=1e12, sender_rate_hz=1e12)
+
+    def feed(**kw):
+        src = UdpBearingSource(port=0, observer_id=3, neighbours=[1, 2, 4], max_age_s=1.5, max_future_s=0.05,
+                               security=BearingFeedSecurity(**kw))
+        src._queue = type("Sink", (), {"put": lambda self, frame: None})()  # measure the feed, not a queue
+        return src
+
+    def cost(make, data) -> float:
+        best = math.inf
+        for _ in range(repeats):
+            src = make()
+            c0 = time.process_time()
+            for d in data:
+                src.datagram(d, ("127.0.0.1", 5), now)
+            best = min(best, (time.process_time() - c0) / len(data))
+        return best * 1e6
+
+    stamps = (repr(now).encode(), repr(now - 5.0).encode(), repr(now + 5.0).encode())
+    pool = [d.replace(T_NOW, stamps[0]).replace(T_STALE, stamps[1]).replace(T_FUTURE, stamps[2])
+            for d, _ in flood_pool(np.random.default_rng(0), 3, [1, 2, 4], n)]
+
+    def limited():
+        src = feed(unproven_rate_hz=1e-6)
+        src.datagram(b"{", ("127.0.0.1", 5), now)  # spends the burst
+        return src
+    good = encode(3, now, "frd", [1, 2, 4], np.eye(3), sigma=0.01)
+    signed = [sign(key, encode(3, now, "frd", [1, 2, 4], np.eye(3), sigma=0.01, seq=i)) for i in range(n)]
+    auth = dict(open_budget, key_file=str(kf), require_auth=True)
+    return {"flood_validated_us": cost(lambda: feed(**open_budget), pool),
+            "flood_rate_limited_us": cost(limited, pool),
+            "valid_frame_us": cost(lambda: feed(**open_budget), [good] * n),
+            "authenticated_frame_us": cost(lambda: feed(**auth), signed),
+            "wrong_key_us": cost(lambda: feed(**auth), [sign(bytes(32), good)] * n)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--datagrams", type=int, default=1_000_000)
     ap.add_argument("--rate-x", type=float, default=100.0, help="flood rate as a multiple of the 30 Hz camera")
-    ap.add_argument("--settle", type=float, default=20.0, help="seconds of flight before the calm window")
+    ap.add_argument("--settle", type=float, default=30.0, help="seconds of flight before the calm window")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--costs", action="store_true", help="only the feed's CPU per datagram, no flight")
     ap.add_argument("--daemon", nargs=4, metavar=("DOC_JSON", "STATS_JSON", "START_AT", "DURATION"))
     ap.add_argument("--sender", nargs=7, metavar=("HOST", "PORT", "N", "RATE", "OBSERVER", "NEIGHBOURS", "SEED"))
     a = ap.parse_args(argv)
@@ -462,6 +514,10 @@ def main(argv=None) -> int:
                                     [int(x) for x in nb.split(",")], int(seed))))
         return 0
     os.environ.setdefault("MAVLINK20", "1")
+    if a.costs:
+        for k, v in feed_costs().items():
+            print(f"{k}: {v:.2f}")
+        return 0
     if a.daemon:
         doc, sp, start, dur = a.daemon
         return asyncio.run(run_daemon(doc, sp, float(start), float(dur)))
