@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "demo": ("offboard.demo.cli", "fly a formation in the built-in simulator, one daemon per drone"),
     "camera": ("offboard.bearings.virtual_camera", "SITL virtual camera: bearings from GCS telemetry"),
     "sweep": ("offboard.sweep.cli", "sweep laws, gains, camera, disturbances, formations (local or Dask)"),
+    "relay": ("offboard.faultrelay", "UDP fault-injection relay for a MAVLink link (loss, latency, blackouts)"),
 }
 
 
