@@ -48,6 +48,10 @@ class EstimateParams:
     p' = v_bias - p / T, T = ``pos_follows_vel_s`` horizontal, ``pos_follows_vel_z_s`` down; 0 =
     not coupled) + an independent Gauss-Markov bias (std ``pos_bias_sigma_m`` horizontal,
     ``height_extra`` times that down, correlation time ``pos_bias_tau_s``).
+    ``origin_sigma_m`` horizontal, ``origin_sigma_z_m`` down: the std of each vehicle's local
+    frame error (PX4 places its EKF origin off the true home): the controllers hold the local
+    estimate, so a position setpoint is held that far off in truth, while the global estimate
+    (GLOBAL_POSITION_INT, ``estimate``) does not show it. ``bias()`` includes it, ``estimate`` not.
     ``common_share`` (n, e, d): share of each Gauss-Markov bias's variance that all vehicles of a
     world have in common (PX4 SIH instances draw their sensor noise from the same unseeded
     sequence); ``offset_common_share`` the same for the offsets. Only the rest differs between
@@ -74,6 +78,8 @@ class EstimateParams:
     pos_follows_vel_z_s: float = 1.2
     common_share: tuple[float, float, float] = (0.3, 0.75, 0.6)
     offset_common_share: tuple[float, float, float] = (0.1, 0.8, 0.6)
+    origin_sigma_m: float = 0.2
+    origin_sigma_z_m: float = 0.37
     bias_order: int = 2
     pos_noise_m: float = 0.002
     vel_noise: float = 0.01
@@ -81,7 +87,7 @@ class EstimateParams:
     def __post_init__(self) -> None:
         _check_nonneg(self, ("pos_bias_sigma_m", "height_extra", "pos_bias_tau_s", "pos_offset_sigma_m",
                              "pos_offset_sigma_z_m", "vel_bias_sigma", "vel_bias_sigma_z", "vel_bias_tau_s",
-                             "vel_bias_tau_z_s", "vel_bias_highpass_s", "pos_follows_vel_s", "pos_follows_vel_z_s", "pos_noise_m",
+                             "vel_bias_tau_z_s", "vel_bias_highpass_s", "pos_follows_vel_s", "pos_follows_vel_z_s", "origin_sigma_m", "origin_sigma_z_m", "pos_noise_m",
                              "vel_noise"))
         if self.vel_bias_sigma_e is not None:
             _check_nonneg(self, ("vel_bias_sigma_e",))
@@ -110,7 +116,7 @@ class EstimateParams:
                    pos_offset_sigma_z_m=0.33, vel_bias_sigma=0.185, vel_bias_sigma_e=None, vel_bias_sigma_z=0.16,
                    vel_bias_tau_s=2.4, vel_bias_tau_e_s=None, vel_bias_tau_z_s=3.4, vel_bias_highpass_s=0.0,
                    pos_follows_vel_s=0.0, pos_follows_vel_z_s=0.0, common_share=(0.0, 0.0, 0.0),
-                   offset_common_share=(0.0, 0.0, 0.0))
+                   offset_common_share=(0.0, 0.0, 0.0), origin_sigma_m=0.0, origin_sigma_z_m=0.0)
 
     def vel_sigma(self) -> np.ndarray:
         e = self.vel_bias_sigma if self.vel_bias_sigma_e is None else self.vel_bias_sigma_e
@@ -163,11 +169,14 @@ class EstimateModel:
         self._pending_dt = 0.0
         pos_sigma = np.array([P.pos_bias_sigma_m, P.pos_bias_sigma_m, P.pos_bias_sigma_m * P.height_extra])
         self.pos_offset = np.zeros((self.n, 3))
+        self.origin_error = np.zeros((self.n, 3))
         if P.enabled:  # start in the stationary distribution, so statistics hold from t = 0
             off_sigma = np.array([P.pos_offset_sigma_m, P.pos_offset_sigma_m, P.pos_offset_sigma_z_m])
             oc = np.asarray(P.offset_common_share, dtype=float)
             self.pos_offset = off_sigma * (np.sqrt(1.0 - oc) * self.rng.standard_normal((self.n, 3))
                                            + np.sqrt(oc) * self.rng.standard_normal(3))
+            self.origin_error = (np.array([P.origin_sigma_m, P.origin_sigma_m, P.origin_sigma_z_m])
+                                 * self.rng.standard_normal((self.n, 3)))
             self._pos = _GaussMarkov(self.n, pos_sigma, np.full(3, P.pos_bias_tau_s), P.bias_order, self.rng,
                                      P.common_share)
             self._vel = _GaussMarkov(self.n, P.vel_sigma(), P.vel_tau(), P.bias_order, self.rng, P.common_share)
@@ -218,9 +227,9 @@ class EstimateModel:
         self.pos_bias = self.pos_offset + self._follow + self._pos.x
 
     def bias(self) -> tuple[np.ndarray, np.ndarray]:
-        """(position bias incl. the offset (n, 3), velocity bias (n, 3)): the smooth part the
-        controllers fly on."""
-        return self.pos_bias, self.vel_bias
+        """(position bias incl. the offset and the local frame's error (n, 3), velocity bias (n, 3)):
+        the smooth part the controllers fly on."""
+        return self.pos_bias - self.origin_error, self.vel_bias
 
     def estimate(self, pos: np.ndarray, vel: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Estimated position and velocity (n, 3) for truth (n, 3); disabled = exact copies."""

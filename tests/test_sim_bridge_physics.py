@@ -375,7 +375,7 @@ def test_estimate_disabled_is_the_truth():
 def test_the_loop_flies_the_estimate_so_zero_velocity_drifts():
     """Facts: leaders on zero-velocity setpoints drift by metres; position hold holds the estimate."""
     n = 20
-    est = EstimateModel(n, EstimateParams(), np.random.default_rng(5))
+    est = EstimateModel(n, EstimateParams.sih_hover(), np.random.default_rng(5))  # hover facts; formation flight: tests/test_px4_fidelity.py
     f = hover(n, estimator=est)
     for k in range(n // 2):
         f.command(k, V, vel=[0.0, 0.0, 0.0])

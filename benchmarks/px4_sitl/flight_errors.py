@@ -213,6 +213,8 @@ def main(argv=None) -> int:
     p.add_argument("--leaders", action="store_true", help="the leaders' true hold")
     p.add_argument("--export", type=Path, help="write the steady windows as a small gzip CSV")
     p.add_argument("--from-export", type=Path, help="statistics of an exported file")
+    p.add_argument("--preset", choices=("defaults", "sih_hover"), default="defaults",
+                   help="with --model: EstimateParams() or EstimateParams.sih_hover() (the hover fit)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="with --model: an EstimateParams field instead of its default (a Python literal)")
     a = p.parse_args(argv)
@@ -224,7 +226,7 @@ def main(argv=None) -> int:
         _print(f"{a.from_export} ({sum(map(len, wins))} windows)", rec)
     if trials:
         rec = error_stats(windows_of(trials), DT)
-        _print(f"PX4 records ({len(trials)} trials)", rec)
+        _print(f"records ({len(trials)} trials)", rec)
         if a.roles:
             for role in ("leader", "follower"):
                 _print(f"  {role}s", error_stats(windows_of(trials, role), DT))
@@ -232,10 +234,12 @@ def main(argv=None) -> int:
             print("leaders' hold:", {k: round(v, 3) for k, v in leader_hold(trials).items()})
     if a.model:
         import ast
+        import dataclasses
         from sim_bridge.estimator import EstimateParams
         over = {k: ast.literal_eval(v) for k, v in (x.split("=", 1) for x in a.param)}
-        m = error_stats(model_windows(EstimateParams(**over)), DT)
-        _print(f"EstimateModel ({over or 'defaults'})", m)
+        base = EstimateParams.sih_hover() if a.preset == "sih_hover" else EstimateParams()
+        m = error_stats(model_windows(dataclasses.replace(base, **over)), DT)
+        _print(f"EstimateModel ({a.preset}{', ' + str(over) if over else ''})", m)
         if rec:
             print("model / record:", {k: round(m[k] / rec[k], 2) for k in rec if rec[k]})
     if a.export:
