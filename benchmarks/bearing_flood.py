@@ -259,7 +259,7 @@ async def run_daemon(doc_path: str, stats_path: str, start_at: float, duration: 
               "port": src.port if src else None, "neighbours": list(d.neighbours), "id": d.id}
         if src is not None:
             st.update(stats=dict(src.stats), rejected_frames=dict(src.rejected_frames),
-                      rejected_bearings=dict(src.rejected_bearings))
+                      rejected_bearings=dict(src.rejected_bearings), lanes=[list(p) for p in src._lanes])
         tmp = Path(stats_path + ".tmp")
         tmp.write_text(json.dumps(st))
         os.replace(tmp, stats_path)
@@ -391,7 +391,10 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
             out["calm"] = await window_run(False)
             progress(f"calm: {json.dumps(out['calm']['motion'])}")
             out["flood"] = await window_run(True)
-            out["mode_after"] = fs.read()["mode"]
+            last = fs.read()
+            out["mode_after"], out["lanes"] = last["mode"], last.get("lanes")
+            out["camera_sender"] = list(sim.links[FOLLOWER][0].transport.get_extra_info("sockname")) \
+                if hasattr(sim, "links") else None
         finally:
             for p in procs:
                 if p.poll() is None:

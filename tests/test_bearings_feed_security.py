@@ -269,3 +269,19 @@ async def test_a_proven_camera_gets_a_lane_a_flood_cannot_fill():
         assert src.stats["frames"] == 11  # and no camera frame was lost
         cam.close()
         flood.close()
+
+
+async def test_stamps_are_judged_at_arrival_not_when_a_stalled_daemon_reads():
+    """A frame stamped 1 s ahead that sat 1 s in the socket (a stalled daemon) is still future:
+    the kernel's arrival stamp is the feed's now (found by the full-size flood benchmark)."""
+    async with UdpBearingSource(port=0, observer_id=1, max_age_s=0.5, max_future_s=0.05) as src:
+        loop = asyncio.get_running_loop()
+        if src._rest is not None:
+            src._rest.cancel()
+        loop.remove_reader(src._sock.fileno())
+        tx = sender()
+        tx.sendto(frame(time.time() + 1.0), ("127.0.0.1", src.port))
+        time.sleep(1.0)  # the event loop is stalled
+        src._drain(src._sock)
+        assert src.rejected_frames == {"future": 1} and src.stats["frames"] == 0
+        tx.close()
