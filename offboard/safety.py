@@ -192,8 +192,8 @@ class Supervisor:
     ``bearing_loss_s``: a follower whose valid neighbour bearings have been fewer than
     ``min_neighbours`` for this long holds position; it resumes once enough are back.
     ``link_loss_s``: no HEARTBEAT for this long -> LINK_LOST (stop streaming).
-    OFFBOARD exits in flight (``offboard``): after a gap in our own stream (a blocked loop) or a
-    stall of the sender, re-enter OFFBOARD; otherwise, out of OFFBOARD for longer than
+    OFFBOARD exits in flight (``offboard``): after a gap in our own stream (a blocked loop), a
+    short link outage or a stall of the sender, re-enter OFFBOARD; otherwise, out of OFFBOARD for longer than
     ``max(2 s, 2/3 link_loss_s)``, the vehicle is under external control and the daemon stops.
     """
 
@@ -206,7 +206,13 @@ class Supervisor:
     _last_tick: float = -1e9  # monotonic time of the last flight tick
     _own_gap_at: float = -1e9  # when our own setpoint stream last had a gap > OWN_GAP_S
     _not_offboard_since: float | None = None
+    _link_gap_at: float = -1e9  # when a flight tick last saw the link silent > LINK_GAP_S (kept across flights)
 
+    # a link outage shorter than link_loss_s but longer than PX4's COM_OF_LOSS_T (1 s) starves PX4
+    # of setpoints too: an OFFBOARD exit this soon after one is its offboard-loss failsafe, which the
+    # daemon undoes by re-entering OFFBOARD (as after a declared link loss), not a pilot taking over
+    LINK_GAP_S = 0.5
+    LINK_GAP_MEMORY_S = 5.0
     OWN_GAP_S = 0.5  # a tick this late means our own stream had a gap PX4 may have failed over on
     OWN_GAP_MEMORY_S = 5.0  # a mode change this soon after such a gap is ours to undo
 
@@ -231,10 +237,17 @@ class Supervisor:
         self._last_tick, self._own_gap_at, self._not_offboard_since = mono, -1e9, None
 
     def offboard(self, now: float, mono: float, vehicle_mode: str | None, stalled: bool,
-                 stall_timeout: float) -> tuple[str, str, Transition | None] | None:
+                 stall_timeout: float, link_age: float = 0.0) -> tuple[str, str, Transition | None] | None:
         """Call every flight tick after ``link``: None (carry on), ``("restart", reason, tr)``
-        (our own stream had a gap or stalled: -> HANDSHAKE, re-enter OFFBOARD) or ``("left",
-        reason, None)`` (a pilot or a failsafe took over: stop, do not fight it)."""
+        (a short link outage, or our own stream had a gap or stalled: -> HANDSHAKE, re-enter
+        OFFBOARD) or ``("left", reason, None)`` (a pilot or a failsafe took over: stop, do not
+        fight it). ``link_age``: s since the autopilot last sent anything."""
+        if link_age > self.LINK_GAP_S:
+            self._link_gap_at = mono
+        elif vehicle_mode not in (None, "OFFBOARD") and mono - self._link_gap_at < self.LINK_GAP_MEMORY_S:
+            reason = (f"vehicle in {vehicle_mode} after a link outage shorter than timeouts.link_loss_s "
+                      f"(PX4's offboard-loss failsafe): re-entering OFFBOARD")
+            return "restart", reason, self.to(now, Mode.HANDSHAKE, reason)
         if mono - self._last_tick > self.OWN_GAP_S:
             self._own_gap_at = mono
         self._last_tick = mono

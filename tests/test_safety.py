@@ -155,3 +155,21 @@ def test_supervisor_offboard_exit_rules():
     s.begin_flight(0.0)
     action, reason, tr = s.offboard(0.02, 0.02, "OFFBOARD", True, 0.8)
     assert action == "restart" and "stalled > 0.8 s" in reason and s.mode == Mode.HANDSHAKE
+
+
+def test_supervisor_undoes_the_failsafe_after_a_short_link_outage():
+    """A link silent > 0.5 s (shorter than link_loss_s) starves PX4 too: an OFFBOARD exit within
+    5 s after it is PX4's offboard-loss failsafe, re-entered; the same exit 6 s later is not."""
+    s = Supervisor(bearing_loss_s=1.0, link_loss_s=3.0, mode=Mode.FLYING)
+    s.begin_flight(0.0)
+    assert s.offboard(0.02, 0.02, "OFFBOARD", False, 0.8, link_age=1.2) is None  # silent, still OFFBOARD
+    action, reason, tr = s.offboard(0.04, 0.04, "RTL", False, 0.8, link_age=0.01)
+    assert action == "restart" and "link outage" in reason and tr.new == Mode.HANDSHAKE
+    s = Supervisor(bearing_loss_s=1.0, link_loss_s=3.0, mode=Mode.FLYING)
+    s.begin_flight(0.0)
+    assert s.offboard(0.02, 0.02, "OFFBOARD", False, 0.8, link_age=1.2) is None
+    t = 0.02
+    while t < 6.0:  # healthy 20 ms ticks for 6 s
+        t += 0.02
+        assert s.offboard(t, t, "OFFBOARD", False, 0.8, link_age=0.01) is None
+    assert s.offboard(t + 0.02, t + 0.02, "POSCTL", False, 0.8, link_age=0.01) is None  # a pilot: counted, not undone

@@ -93,11 +93,13 @@ async def _loop(d, watch: asyncio.Task) -> str:
             d.stop.set()
             return "stop"
         st = d.vehicle.state
-        d.note(d.sup.link(now, st.link_age(now)))
+        age = st.link_age(now)
+        d.note(d.sup.link(now, age))
         if d.sup.mode == Mode.LINK_LOST:
             d.row(now, tm)
             return "link_lost"
-        verdict = d.sup.offboard(now, time.monotonic(), st.mode, _stalled(watch), d.sender.stall_timeout)
+        verdict = d.sup.offboard(now, time.monotonic(), st.mode, _stalled(watch), d.sender.stall_timeout,
+                                 link_age=age)
         if verdict is not None:
             action, reason, tr = verdict
             d.note(tr)
