@@ -360,7 +360,7 @@ def plot(out, path):
     sim = [(x["agents"], x["us_per_step_sim"]) for x in g if x["us_per_step_sim"]]
     ax1.loglog(*zip(*sim), "s-", label="(b) offboard/sim")
     ax1.loglog(n, [x["us_per_step_batch"] for x in g], "^-", label="(c) batch (numba, 1 thread)")
-    ax1.set_xlabel("agents (k-nearest formation, ~4.5 directed edges per agent)")
+    ax1.set_xlabel("agents (k-nearest formation, ~4.8 directed edges per agent)")
     ax1.set_ylabel("wall time per control step (us)")
     ax1.set_title("cost vs agents (1 run)")
     ax1.grid(True, which="both", alpha=0.3)
