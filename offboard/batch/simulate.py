@@ -132,7 +132,7 @@ def simulate(formation: Formation, plant, controller, edges, leader_velocity: Le
     if noise_kind == K.NOISE_TABLE and (noise_tab.shape[0] < n_ctrl or noise_tab.shape[1:] != (B, M, d)):
         raise ValueError(f"BearingNoise.table: shape {noise_tab.shape}, need ({n_ctrl}, {B}, {M}, {d})")
 
-    ii, _, pair_starts, _ = _group_layout(groups, n, fidx)  # the numpy path's checks and errors
+    _group_layout(groups, n, fidx)  # only for the numpy path's checks and error messages
     raw = np.zeros(n, int) if groups is None else np.asarray(groups, int)
     names = np.unique(raw)
     labels = np.searchsorted(names, raw).astype(np.int64)
@@ -187,5 +187,4 @@ def simulate(formation: Formation, plant, controller, edges, leader_velocity: Le
         err = bearing_error(g, formation.bearings)
     if groups is None:
         peak, mind = peak[:, 0], mind[:, 0]
-    del ii, pair_starts
     return SimResult(T, P, V, U, V0, err, fidx, lidx, peak, mind, dt, Tc, wall, "rk4")
