@@ -171,11 +171,14 @@ def run_sender(host: str, port: int, n: int, rate: float, observer: int, neighbo
     t0 = time.time()
     cpu0 = time.process_time()
     k = 0
+    now = time.time()
+    stamps = (repr(now).encode(), repr(now - 5.0).encode(), repr(now + 5.0).encode())
     while k < n:
         due = min(n, int((time.time() - t0) * rate) + 1)
-        now = time.time()
-        stamps = (repr(now).encode(), repr(now - 5.0).encode(), repr(now + 5.0).encode())
         while k < due:
+            if k % 64 == 0:  # fresh stamps: a batch after a stall of the sender is long
+                now = time.time()
+                stamps = (repr(now).encode(), repr(now - 5.0).encode(), repr(now + 5.0).encode())
             if k % 1000 == 999:
                 data, what = oversize, {"frame.oversize": 1}
             else:
@@ -433,9 +436,9 @@ def report(out: dict) -> str:
         f"CPU of the flooded daemon: calm {c['cpu_s'] / c['wall_s']:.3f} core, flood {f['cpu_s'] / f['wall_s']:.3f} core",
         f"RSS of the flooded daemon: {f['rss_before_mb']:.1f} MB before the flood, {f['rss_after_mb']:.1f} MB after; "
         f"max RSS {f['max_rss_mb']:.1f} MB",
-        f"rejected frames by reason (counted / sent): " + ", ".join(
+        "rejected frames by reason (counted / sent): " + ", ".join(
             f"{r} {f['rejected_frames'].get(r, 0)}/{ef[r]}" for r in sorted(set(ef) | set(f["rejected_frames"]))),
-        f"rejected bearings by reason (counted / sent): " + ", ".join(
+        "rejected bearings by reason (counted / sent): " + ", ".join(
             f"{r} {f['rejected_bearings'].get(r, 0)}/{eb[r]}" for r in sorted(set(eb) | set(f["rejected_bearings"]))),
         f"real frames sent / accepted (displaced): calm {c['real_sent']} / {c['real_frames']} ({c['real_displaced']}), "
         f"flood {f['real_sent']} / {f['real_frames']} ({f['real_displaced']}); at the feed during the flood: "

@@ -3,7 +3,6 @@ allow-list, HMAC-SHA256 authenticated frames (key file permissions, unauthentica
 replayed frames rejected and counted), and the sender example of docs/bearings.md run as written."""
 
 import asyncio
-import json
 import os
 import re
 import socket
