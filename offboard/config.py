@@ -44,6 +44,18 @@ DAEMON_GAINS: dict[str, dict[str, Any]] = {
 
 
 @dataclass(frozen=True)
+class SigningConfig:
+    """MAVLink 2 signing of the link to the autopilot (docs/mavlink.md, Signing); off without a key."""
+
+    key_file: str | None = spec(None, doc="32-byte key (64 hex digits or 32 raw bytes), mode 0600, owned by the "
+                                          "daemon's user; relative to this config file; null: no signing. New key: "
+                                          "python -m offboard.mavlink.signing --new-key FILE")
+    link_id: int = spec(0, ge=0, le=255, doc="our MAVLink signing link id")
+    timestamp_file: str | None = spec(None, doc="where the signing timestamp persists across restarts (relative "
+                                                "to this config file; null: KEY_FILE.timestamp)")
+
+
+@dataclass(frozen=True)
 class VehicleConfig:
     id: int = spec(doc="formation agent id this drone flies")
     sysid: int = spec(ge=1, le=255, doc="autopilot MAV_SYS_ID")
@@ -157,12 +169,13 @@ class ConfigFile:
     reference: ReferenceConfig = spec(factory=ReferenceConfig)
     on_stop: Literal["hold", "land"] = "hold"
     log: LogConfig = spec(factory=LogConfig)
+    signing: SigningConfig = spec(factory=SigningConfig)
 
 
 # YAML section -> dataclass (the schema test checks these agree field by field)
 SECTIONS = {"vehicle": VehicleConfig, "control": ControlConfig, "limits": Limits, "geofence": Geofence,
             "timeouts": TimeoutsConfig, "start": StartConfig, "bearings": BearingsConfig,
-            "reference": ReferenceConfig, "log": LogConfig}
+            "reference": ReferenceConfig, "log": LogConfig, "signing": SigningConfig}
 
 
 @dataclass(frozen=True)
@@ -183,6 +196,7 @@ class DroneConfig:
     path: str = "<memory>"
     formation_path: str = ""
     raw: dict = field(default_factory=dict, repr=False, compare=False)  # the validated document
+    signing: SigningConfig = field(default_factory=SigningConfig)  # paths absolute
 
     @property
     def is_leader(self) -> bool:
@@ -257,12 +271,31 @@ def _check_url(doc: LocatedYaml, fld: str, url: str) -> None:
         raise doc.error(fld, str(exc)) from None
 
 
+def _check_signing(doc: LocatedYaml, sc: SigningConfig, vehicle: VehicleConfig, base_dir: Path) -> SigningConfig:
+    """The signing section with its paths made absolute; the key file is loaded now (mode, owner, size)."""
+    from .signing import KeyFileError, load_key
+
+    if sc.key_file is None:
+        return sc
+    if vehicle.backend == "mavsdk":
+        raise doc.error("signing.key_file", "the mavsdk backend (MAVSDK 4.x) has no MAVLink signing API; "
+                                                    "use vehicle.backend pymavlink or remove the key")
+    key_file = str(base_dir / sc.key_file)
+    try:
+        load_key(key_file)
+    except KeyFileError as exc:
+        raise doc.error("signing.key_file", str(exc)) from None
+    ts = None if sc.timestamp_file is None else str(base_dir / sc.timestamp_file)
+    return replace(sc, key_file=key_file, timestamp_file=ts)
+
+
 def build_config(doc: LocatedYaml, base_dir: Path) -> DroneConfig:
     """Validate a document (fields, then semantics) and build the DroneConfig."""
     doc.mapping("vehicle, formation, ...")
     cf: ConfigFile = build(ConfigFile, doc.data, doc, "", RULES)
     vehicle, control, limits, geofence = cf.vehicle, cf.control, cf.limits, cf.geofence
     _check_url(doc, "vehicle.url", vehicle.url)
+    signing = _check_signing(doc, cf.signing, vehicle, base_dir)
 
     fpath = Path(cf.formation)
     if not fpath.is_absolute():
@@ -314,7 +347,8 @@ def build_config(doc: LocatedYaml, base_dir: Path) -> DroneConfig:
     if cf.log.rate_hz is not None and cf.log.rate_hz > control.rate_hz:
         raise doc.error("log.rate_hz", f"{cf.log.rate_hz:g} exceeds control.rate_hz {control.rate_hz:g}")
     return DroneConfig(vehicle, formation, role, control, limits, geofence, cf.timeouts, cf.start, cf.bearings,
-                       ref_cfg, ref, cf.on_stop, cf.log, doc.path, str(fpath), copy.deepcopy(doc.data))
+                       ref_cfg, ref, cf.on_stop, cf.log, doc.path, str(fpath), copy.deepcopy(doc.data),
+                       signing=signing)
 
 
 def load_config(path: str | Path) -> DroneConfig:

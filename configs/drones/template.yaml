@@ -71,3 +71,8 @@ log:
   dir: logs                    # relative to this file; one CSV per run
   flush_s: 1.0
   rate_hz: null                # rows per second (null: every control tick)
+
+signing:                       # MAVLink 2 signing of the autopilot link (docs/mavlink.md, Signing); pymavlink only
+  key_file: null               # 32-byte key, mode 0600 (python -m offboard.mavlink.signing --new-key FILE); null: off
+  link_id: 0                   # our signing link id
+  timestamp_file: null         # persisted signing timestamp (null: KEY_FILE.timestamp)

@@ -326,7 +326,7 @@ class Daemon:
                                    self.cfg.log.rate_hz)
         source = self._make_source()
         try:
-            self.vehicle = await open_vehicle(self.cfg.vehicle, self.log)
+            self.vehicle = await open_vehicle(self.cfg.vehicle, self.log, self.cfg.signing)
             self.policy = replace(self.policy, position_setpoints=self.vehicle.supports_position_setpoints)
             await source.start()
             try:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import errno
-import hashlib
 import logging
 import os
 import socket
@@ -20,17 +19,13 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from .. import signing as _signing  # noqa: E402
+from ..signing import SIGNING_EPOCH, signing_timestamp  # noqa: E402,F401
 from .url import Endpoint, parse_url  # noqa: E402
 
 log = logging.getLogger(__name__)
 
-SIGNING_EPOCH = 1420070400  # MAVLink signing timestamps count 10 us units from 2015-01-01
 QUEUE_SIZE = 512
-
-
-def signing_timestamp(now: float | None = None) -> int:
-    """The MAVLink 2 signing timestamp for UNIX time ``now`` (a peer rejects the default 0)."""
-    return int(((time.time() if now is None else now) - SIGNING_EPOCH) * 1e5)
 
 
 def rx_time(msg) -> float:
@@ -40,25 +35,11 @@ def rx_time(msg) -> float:
 
 class _MAVLink(mavlink2.MAVLink):
     """pymavlink's codec with one fix: the signature is checked *before* the stream timestamp is
-    advanced. pymavlink records the timestamp first, so one forged frame with a future timestamp
-    (wrong key) made every genuine frame after it look like a replay."""
+    advanced (pymavlink records the timestamp first, so one forged frame with a future timestamp
+    made every genuine frame after it look like a replay); rejections counted by reason."""
 
     def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
-        h = hashlib.sha256(self.signing.secret_key)
-        h.update(msgbuf[:-6])
-        if h.digest()[:6] != msgbuf[-6:]:
-            return False
-        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
-        timestamp = tlow + (thigh << 32)
-        key = (msgbuf[-13], srcSystem, srcComponent)
-        last = self.signing.stream_timestamps.get(key)
-        if last is not None and timestamp <= last:
-            return False  # replay
-        if last is None and timestamp + 6000 * 1000 < self.signing.timestamp:
-            return False  # a new stream more than a minute behind us
-        self.signing.stream_timestamps[key] = timestamp
-        self.signing.timestamp = max(self.signing.timestamp, timestamp)
-        return True
+        return _signing.check_signature(self, msgbuf, srcSystem, srcComponent)
 
 
 class LinkClosed(ConnectionError):
@@ -231,7 +212,8 @@ class MavlinkLink:
         s = dict(self._stats)
         if self.mav.signing.secret_key is not None:
             s.update(sig_good=self.mav.signing.goodsig_count, sig_bad=self.mav.signing.badsig_count,
-                     sig_rejected_unsigned=self.mav.signing.reject_count)
+                     sig_rejected_unsigned=self.mav.signing.rejected["unsigned"],
+                     **{f"sig_{k}": v for k, v in _signing.rejections(self.mav.signing).items()})
         return s
 
     # ----- sending -----
@@ -360,19 +342,11 @@ class MavlinkLink:
 
 
 def setup_signing(mav: mavlink2.MAVLink, key: bytes, *, link_id: int = 0,
-                  accept_unsigned: Iterable[str] = ()) -> None:
+                  accept_unsigned: Iterable[str] = (), timestamp: int | None = None) -> None:
     """MAVLink 2 signing on a pymavlink ``MAVLink`` object: sign outgoing, verify incoming."""
-    if not isinstance(key, (bytes, bytearray)) or len(key) != 32:
-        raise ValueError(f"MAVLink signing key must be 32 bytes, got "
-                         f"{len(key) if isinstance(key, (bytes, bytearray)) else type(key).__name__}")
-    if not 0 <= link_id <= 255:
-        raise ValueError(f"MAVLink signing link_id must be 0..255, got {link_id}")
-    allowed = {getattr(mavlink2, f"MAVLINK_MSG_ID_{n}") for n in accept_unsigned}
-    mav.signing.secret_key = bytes(key)
-    mav.signing.link_id = link_id
-    mav.signing.timestamp = signing_timestamp()
-    mav.signing.sign_outgoing = True
-    mav.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id in allowed
+    from .signing import setup_signing as setup
+
+    setup(mav, key, link_id=link_id, accept_unsigned=accept_unsigned, timestamp=timestamp)
 
 
 async def send_heartbeats(link: MavlinkLink, period: float = 1.0) -> None:

@@ -25,6 +25,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from .link import MavlinkLink, rx_time, send_heartbeats  # noqa: E402
+from .signing import describe as describe_signing, rejections  # noqa: E402
 from ..core.rotation import AttitudeHistory, from_euler  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -226,15 +227,20 @@ class MavlinkVehicle:
         self.other_autopilots: set[int] = set()  # autopilot sysids heard on this link that are not ours
         self._t0 = time.monotonic()
         self._owns_link = False
+        self.signing = None  # signing.LinkSigning when this vehicle's link signs
         self.url = str(link.endpoint)
         link.add_listener(self._on_message)
 
     @classmethod
     async def open(cls, url: str, target_system: int, source_system: int = 1,
-                   source_component: int = 191) -> MavlinkVehicle:
-        """Open a link of its own (OSError if the port is taken); ``aclose`` closes it."""
-        v = cls(await MavlinkLink.open(url, source_system, source_component), target_system)
-        v._owns_link, v.url = True, str(url)
+                   source_component: int = 191, signing=None) -> MavlinkVehicle:
+        """Open a link of its own (OSError if the port is taken); ``aclose`` closes it.
+        ``signing`` (a ``signing.LinkSigning``): sign everything, accept only signed frames."""
+        link = await MavlinkLink.open(url, source_system, source_component)
+        if signing is not None:
+            signing.apply(link.mav)
+        v = cls(link, target_system)
+        v._owns_link, v.url, v.signing = True, str(url), signing
         return v
 
     @property
@@ -251,6 +257,9 @@ class MavlinkVehicle:
 
     async def aclose(self) -> None:
         self.close()
+        if self.signing is not None:
+            self.signing.save(self.link.mav)
+            log.info("sysid %d: %s", self.target_system, describe_signing(self.link.mav))
         if self._owns_link:
             await self.link.close()
 
@@ -259,8 +268,28 @@ class MavlinkVehicle:
         return self.state.attitude_history
 
     def run(self):
-        """Background work to run in the owner's TaskGroup: our HEARTBEAT at 1 Hz."""
-        return send_heartbeats(self.link, 1.0)
+        """Background work to run in the owner's TaskGroup: our HEARTBEAT at 1 Hz (and, when
+        signing, the signing timestamp saved every few seconds)."""
+        if self.signing is None:
+            return send_heartbeats(self.link, 1.0)
+        return self._run_signed()
+
+    async def _run_signed(self) -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(send_heartbeats(self.link, 1.0))
+            tg.create_task(self.signing.keep_saved(self.link.mav))
+            tg.create_task(self._report_rejections())
+
+    async def _report_rejections(self, period: float = 1.0) -> None:
+        """Log each rejection reason the first time it occurs (then only in the close summary)."""
+        seen: set[str] = set()
+        while not self.link.closed:
+            await asyncio.sleep(period)
+            for reason, n in rejections(self.link.mav.signing).items():
+                if n and reason not in seen:
+                    seen.add(reason)
+                    log.warning("sysid %d: MAVLink frame rejected by signing: %s (counted; further ones "
+                                "not logged)", self.target_system, reason)
 
     async def status_texts(self):
         """``async for text in vehicle.status_texts()``: the autopilot's STATUSTEXT, until closed."""

@@ -54,13 +54,18 @@ class Vehicle(Protocol):
     async def aclose(self) -> None: ...
 
 
-async def open_vehicle(cfg, log: logging.Logger | None = None) -> Vehicle:
+async def open_vehicle(cfg, log: logging.Logger | None = None, signing=None) -> Vehicle:
     """The vehicle of a ``config.VehicleConfig`` (``backend``, ``url``, ``sysid``, our ids).
-    pymavlink opens its link now (OSError if the port is taken); MAVSDK connects in ``connect``."""
+    pymavlink opens its link now (OSError if the port is taken); MAVSDK connects in ``connect``.
+    ``signing``: a ``config.SigningConfig`` (MAVLink 2 signing; pymavlink only)."""
     if cfg.backend == "mavsdk":
+        if signing is not None and signing.key_file is not None:
+            raise ValueError("MAVLink signing needs vehicle.backend pymavlink: MAVSDK 4.x has no signing API")
         from .mavsdk_backend import MavsdkVehicle
 
         return await MavsdkVehicle.open(cfg.url, cfg.sysid, log)
     from .px4 import MavlinkVehicle
+    from .signing import LinkSigning
 
-    return await MavlinkVehicle.open(cfg.url, cfg.sysid, cfg.source_system, cfg.companion_compid)
+    return await MavlinkVehicle.open(cfg.url, cfg.sysid, cfg.source_system, cfg.companion_compid,
+                                     LinkSigning.from_config(signing))
