@@ -13,6 +13,7 @@ over the second half; leader floor).
 
     python benchmarks/px4_sitl/lockstep.py --laws plain_velocity,px4_velocity,paper_velocity --trials 10
     python benchmarks/px4_sitl/lockstep.py --estimate-preset sih_hover      # the hover-fitted model
+    python benchmarks/px4_sitl/lockstep.py --leader-floor 24                 # the leaders alone: the floor
 """
 
 from __future__ import annotations
@@ -120,6 +121,38 @@ def fly(setup: dict, law: dict, seed: int, estimate: EstimateParams) -> dict:
             "min_separation_m": float(sep.min())}
 
 
+def leader_floor_only(setup: dict, estimate: EstimateParams, worlds: int = 24) -> dict:
+    """The leader floor without followers: the leaders on their position hold for 60 s, the floor
+    (metrics.leader_floor) every 0.3 s over 30-60 s, median per world; and the leaders' relative
+    true position (mean over 30-60 s) minus the nominal, RMS per axis."""
+    f = load_formation((ROOT / setup["formation"]).resolve()).embed_3d().to_frame("ned")
+    T = f.target()
+    E = np.asarray(f.edges)
+    d = T[E[:, 1]] - T[E[:, 0]]
+    gs = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    isl = np.array([f.is_leader(a) for a in f.ids])
+    mask = ~(isl[E[:, 0]] & isl[E[:, 1]])
+    li = np.flatnonzero(isl)
+    floors, rel = [], []
+    for w in range(worlds):
+        est = EstimateModel(f.n, estimate, np.random.default_rng(100 + w))
+        fleet = Fleet(f.n, VehicleLimits(), T, np.ones(f.n, bool), estimator=est)
+        for k in range(f.n):
+            fleet.command(k, SetpointKind.POSITION, pos=T[k], vel=np.zeros(3))
+        P = []
+        for i in range(6000):
+            fleet.step(0.01)
+            if i >= 3000 and i % 100 == 0:
+                P.append(fleet.pos.copy())
+        P = np.array(P)
+        floors.append(float(np.nanmedian(metrics.leader_floor(P, E, gs, np.flatnonzero(~isl), mask, every=3,
+                                                               formation=f))))
+        rel.append((P[:, li[1]] - P[:, li[0]]).mean(0) - (T[li[1]] - T[li[0]]))
+    rel = np.array(rel)
+    return {"floor_median": float(np.median(floors)), "floor_quartiles": np.percentile(floors, [25, 75]).tolist(),
+            "leader_relative_rms_ned": np.sqrt((rel ** 2).mean(0)).tolist()}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--setup", type=Path, default=HERE / "setups.yaml")
@@ -128,10 +161,17 @@ def main(argv=None) -> int:
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--estimate-preset", choices=("default", "sih_hover"), default="default")
     p.add_argument("--json", type=Path, help="write the per-trial figures here")
+    p.add_argument("--leader-floor", type=int, metavar="WORLDS", help="only the leaders: the floor over WORLDS worlds")
     a = p.parse_args(argv)
     data = yaml.safe_load(a.setup.read_text())
     setup = data["setups"][a.setup_name]
     est = EstimateParams.sih_hover() if a.estimate_preset == "sih_hover" else EstimateParams()
+    if a.leader_floor:
+        r = leader_floor_only(setup, est, a.leader_floor)
+        print(f"leader floor ({a.estimate_preset}, {a.leader_floor} worlds): median {r['floor_median']:.3f}, quartiles "
+              f"{r['floor_quartiles'][0]:.3f}-{r['floor_quartiles'][1]:.3f}; leaders' relative position, RMS n/e/d "
+              + " / ".join(f"{x:.2f}" for x in r["leader_relative_rms_ned"]) + " m")
+        return 0
     out = {}
     for name in a.laws.split(","):
         law = data["laws"][name]
