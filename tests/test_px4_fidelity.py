@@ -2,7 +2,9 @@
 benchmarks/px4_sitl/identify.py): the recorded setpoint sequence replayed through sim_bridge's
 physics with its default VehicleLimits / DelayParams, from the recorded initial state, with PX4's
 recorded estimate error and attitude-estimate error replayed as exogenous signals (they are what
-PX4 flew on); and EstimateModel's stationary statistics against the recorded hover.
+PX4 flew on); EstimateModel's hover fit (EstimateParams.sih_hover) against the recorded hover; and
+EstimateModel's defaults against PX4's estimate error in formation flight (26 harness trials,
+tests/data/px4_sih/formation_errors.csv.gz, benchmarks/px4_sitl/flight_errors.py).
 
 The bounds are set from the fit with about 10 % margin; the previous defaults and the perturbed
 models listed in docs/simulator.md ("Fidelity to PX4 SIH") fail at least one of them, and
