@@ -315,7 +315,7 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
 
     out: dict = {"datagrams": n, "rate_x": rate_x, "flood_rate": rate, "window_s": window}
     start_at = time.time() + 15.0
-    duration = 25.0 + settle + 2 * window + 30.0
+    duration = 3600.0  # stopped by SIGINT at the end (a lagging simulator must not outlast it)
     procs, stats = [], []
     async with SimBridge(f, world, plan, physics_hz=PHYSICS_HZ, seed=seed) as sim:
         # count the real camera's datagrams to the follower where the simulator sends them
@@ -413,6 +413,9 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
     out["exit_codes"] = [p.returncode for p in procs]
     if any(out["exit_codes"]):
         out["stderr"] = errs
+    f_ = out["flood"]
+    f_["flood_arrived"] = f_["datagrams"] - f_["real_frames"]
+    f_["lost_before_socket"] = f_["sender"]["sent"] - f_["flood_arrived"] - f_["kernel_drops"]
     c, fl = out["calm"]["motion"], out["flood"]["motion"]
     out["median_shift_m"] = float(np.linalg.norm(np.subtract(fl["median"], c["median"])))
     return out
@@ -443,7 +446,7 @@ def report(out: dict) -> str:
         f"real frames sent / accepted (displaced): calm {c['real_sent']} / {c['real_frames']} ({c['real_displaced']}), "
         f"flood {f['real_sent']} / {f['real_frames']} ({f['real_displaced']}); at the feed during the flood: "
         f"{f['displaced']}; calm: {c['displaced']}; flood datagrams the kernel dropped (buffer full, unread): "
-        f"{f['kernel_drops']}",
+        f"{f['kernel_drops']}; lost before the socket (loopback backlog, softnet): {f['lost_before_socket']}",
         f"follower motion (distance from the window's median position): calm rms {c['motion']['rms_m']:.3f} m, "
         f"max {c['motion']['max_m']:.3f} m; flood rms {f['motion']['rms_m']:.3f} m, max {f['motion']['max_m']:.3f} m; "
         f"median shift {out['median_shift_m']:.3f} m",
