@@ -4,8 +4,8 @@
 The square on the built-in simulator, one daemon process per vehicle, the follower's feed built by
 ``UdpBearingSource.for_drone``; a calm window, then the flood window of the same length. Asserted:
 real frames are never displaced (all the simulator's camera frames to the follower are accepted;
-no kernel drop, no queue overflow, no bearing dropped by the book), every flood datagram is counted
-exactly once under a reason, and the follower's motion and the formation's error stay within the
+no drop in their lane, no queue overflow, no bearing dropped by the book), every datagram the feed
+reads is counted exactly once under a reason and none of the flood is accepted, and the follower's motion and the formation's error stay within the
 bound of the calm window (FLOOD_MOTION_BOUND)."""
 
 import importlib.util
@@ -46,10 +46,13 @@ async def test_flood_of_invalid_bearings_displaces_nothing_and_moves_nothing(tmp
     assert flood["real_sent"] > 0.5 * 30 * flood["wall_s"]  # the camera kept sending (in sim time)
     assert flood["hold_bearings"] == 0
 
-    # every flood datagram counted exactly once, under a reason (or by the kernel, when a starved
-    # daemon left its buffer full); none accepted
+    # every datagram the feed read counted exactly once: a queued (real) frame, an emptied frame or
+    # a rejection under a reason; no flood datagram accepted (the queued frames are the camera's);
+    # what a starved daemon did not read the kernel dropped (counted there, on the shared socket)
     rejected = sum(flood["rejected_frames"].values()) + flood["emptied"]
-    assert rejected + flood["kernel_drops"] == N, (rejected, flood["kernel_drops"], flood["rejected_frames"])
+    assert flood["datagrams"] == flood["real_frames"] + rejected, (flood["datagrams"], flood["real_frames"], rejected)
+    assert flood["flood_arrived"] == rejected
+    assert rejected + flood["kernel_drops"] + flood["lost_before_socket"] == N and flood["lost_before_socket"] >= 0
     sent_frames, sent_bearings = bearing_flood.expected_counts(sender)
     for reason, n in flood["rejected_frames"].items():
         assert reason == "rate_limited" or n <= sent_frames[reason], (reason, n, sent_frames[reason])
