@@ -125,7 +125,7 @@ def verify(signing, msgbuf, src_system: int, src_component: int) -> str | None:
     """Check a signed frame against pymavlink's ``MAVLinkSigning`` state ``signing``: None if good
     (the stream's timestamp then advances), else the reason: ``wrong_key`` (signature does not
     match), ``replayed`` (timestamp not newer than the stream's last), ``old`` (a new stream more
-    than a minute behind). The signature is checked first, so a forged frame never moves a stream."""
+    than a minute behind both our timestamp and the clock). The signature is checked first, so a forged frame never moves a stream."""
     h = hashlib.sha256(signing.secret_key)
     h.update(msgbuf[:-6])
     if h.digest()[:6] != msgbuf[-6:]:
@@ -135,8 +135,8 @@ def verify(signing, msgbuf, src_system: int, src_component: int) -> str | None:
     last = signing.stream_timestamps.get(key)
     if last is not None and timestamp <= last:
         return "replayed"
-    if last is None and timestamp + NEW_STREAM_WINDOW < signing.timestamp:
-        return "old"
+    if last is None and timestamp + NEW_STREAM_WINDOW < min(signing.timestamp, signing_timestamp()):
+        return "old"  # min with the clock: a persisted timestamp ahead of the clock must not lock a peer out
     signing.stream_timestamps[key] = timestamp
     signing.timestamp = max(signing.timestamp, timestamp)
     return None

@@ -32,6 +32,10 @@ def add_arguments(p: argparse.ArgumentParser, scenario_help: str = WORLD_HELP) -
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
     p.add_argument("--physics-hz", type=float, default=250.0, help="fixed physics step rate (default 250)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the estimate/camera noise")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing: the vehicles sign everything and accept only frames signed with this "
+                        "key (32 bytes, 64 hex digits, mode 0600; docs/mavlink.md, Signing)")
+    p.add_argument("--signing-link-id", type=int, default=0, help="the vehicles' signing link id (default 0)")
     p.add_argument("-v", "--verbose", action="store_true", help="log mode changes and failsafes")
 
 
@@ -82,10 +86,15 @@ async def _main(args, load_world=None) -> int:
         import dataclasses
         world = dataclasses.replace(world, spawn=tuple(parse_homes(args.homes, formation.n)),
                                     airborne=(False,) * formation.n)
+    key = None
+    if getattr(args, "signing_key", None):
+        from offboard.signing import load_key
+        key = load_key(args.signing_key)
     sim = SimBridge(formation, world, PortPlan(args.port_offset), speed=args.speed,
                     estimate_error=not args.no_estimate_error, delay=not args.no_delay,
                     camera=not args.no_camera, physics_hz=args.physics_hz, seed=args.seed,
-                    truth_link=not args.no_truth_link)
+                    truth_link=not args.no_truth_link, signing_key=key,
+                    signing_link_id=getattr(args, "signing_link_id", 0))
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -104,6 +113,9 @@ async def _main(args, load_world=None) -> int:
         for w in done:
             w.result()
         print(f"sim_bridge: stopped at t={sim.t:.3f} s sim", flush=True)
+        if key is not None:
+            tot = {r: sum(c[f"sig_{r}"] for c in sim.counters) for r in ("unsigned", "wrong_key", "replayed", "old")}
+            print("sim_bridge: signing rejected " + ", ".join(f"{r} {n}" for r, n in tot.items()), flush=True)
     return 0
 
 

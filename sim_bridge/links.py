@@ -20,6 +20,7 @@ from collections import Counter  # noqa: E402
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from offboard import signing  # noqa: E402
 from sim_bridge.framing import decode_set_position_target_local_ned  # noqa: E402
 
 log = logging.getLogger("sim_bridge.links")
@@ -27,6 +28,14 @@ log = logging.getLogger("sim_bridge.links")
 AUTOPILOT_COMPONENT = 1
 OFFBOARD_LINK, GCS_LINK = 0, 1
 MAX_DATAGRAM = 1400  # bytes of MAVLink frames batched into one telemetry datagram (below a 1500 MTU)
+CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mavlink2.mavlink_map.items()}
+
+
+class _VerifyingMAVLink(mavlink2.MAVLink):
+    """pymavlink's parser with offboard.signing's verify (signature before timestamp, reasons counted)."""
+
+    def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:
+        return signing.check_signature(self, msgbuf, srcSystem, srcComponent)
 
 
 class Link(asyncio.DatagramProtocol):
@@ -34,10 +43,15 @@ class Link(asyncio.DatagramProtocol):
     parser reset per datagram (a datagram is a unit: a truncated frame never merges into the next),
     and the peer-following remote address. Received messages go to ``dispatcher.handle(link, msg)``;
     a datagram that is exactly one SET_POSITION_TARGET_LOCAL_NED frame takes the fast path
-    (sim_bridge.framing, no pymavlink) to ``dispatcher.handle_setpoint(link, fields...)``."""
+    (sim_bridge.framing, no pymavlink) to ``dispatcher.handle_setpoint(link, fields...)``.
+
+    With ``signing_key`` (32 bytes) the link signs everything it sends (the fast-path telemetry
+    frames signed after encoding, ``signing.sign_frame``) and accepts only signed frames with a
+    good signature and a new timestamp: the setpoint fast path is off (every frame is verified by
+    the pymavlink parser); rejections are counted as ``sig_<reason>`` and logged once per reason."""
 
     def __init__(self, dispatcher, k: int, kind: int, default_remote: tuple[str, int], counters: Counter,
-                 peer_timeout_s: float = 3.0):
+                 peer_timeout_s: float = 3.0, signing_key: bytes | None = None, link_id: int = 0):
         self.dispatcher = dispatcher
         self.peer_timeout_s = float(peer_timeout_s)
         self.k = k
@@ -47,8 +61,16 @@ class Link(asyncio.DatagramProtocol):
         self.peer_seen = -math.inf
         self.transport: asyncio.DatagramTransport | None = None
         self.mav = mavlink2.MAVLink(self, srcSystem=k + 1, srcComponent=AUTOPILOT_COMPONENT)
-        self.parser = mavlink2.MAVLink(None, srcSystem=k + 1, srcComponent=AUTOPILOT_COMPONENT)
+        self.parser = _VerifyingMAVLink(None, srcSystem=k + 1, srcComponent=AUTOPILOT_COMPONENT)
         self.parser.robust_parsing = True
+        self.signed = signing_key is not None
+        if self.signed:
+            signing.configure(self.mav.signing, signing_key, link_id)
+            self.parser.signing = self.mav.signing  # one state, as one pymavlink object or PX4's channel:
+            # a peer's newer timestamp moves ours forward, so we never fall a minute behind it
+        self._rejected_total = 0
+        self._seen: Counter = Counter()
+        self._logged_reasons: set[str] = set()
         self.counters: Counter = counters
         self.batch: bytearray | None = None  # collecting frames for one datagram when not None
 
@@ -64,7 +86,7 @@ class Link(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr) -> None:
         self.counters["datagrams"] += 1
-        if data[:1] == b"\xfd":
+        if data[:1] == b"\xfd" and not self.signed:
             fast = decode_set_position_target_local_ned(data)
             if fast is not None:  # the hot path: one valid setpoint frame, decoded without pymavlink
                 f = fast[2]
@@ -85,7 +107,8 @@ class Link(asyncio.DatagramProtocol):
                 try:
                     msgs = [p.decode(bytearray(data))]
                 except mavlink2.MAVError:
-                    self.counters["bad_frames"] += 1
+                    if not (self.signed and self._count_rejections(addr)):
+                        self.counters["bad_frames"] += 1
                     return
                 leftover = 0
             else:
@@ -100,9 +123,11 @@ class Link(asyncio.DatagramProtocol):
             return
         if leftover:
             self.counters["truncated"] += 1
+        rejected = self.signed and self._count_rejections(addr)
         for m in msgs:
             if m.get_type() == "BAD_DATA":
-                self.counters["bad_frames"] += 1
+                if not (rejected and "signature" in str(getattr(m, "reason", ""))):
+                    self.counters["bad_frames"] += 1
                 continue
             self.counters["frames"] += 1
             self.peer = (addr[0], addr[1])
@@ -112,6 +137,26 @@ class Link(asyncio.DatagramProtocol):
             except Exception:
                 self.counters["handler_errors"] += 1
                 log.exception("vehicle %d: error handling %s", self.k + 1, m.get_type())
+
+    def _count_rejections(self, addr) -> bool:
+        """Signing rejections since the last call added to the vehicle's ``sig_<reason>`` counters
+        (shared by its two links); True if any. Each reason is logged once per link."""
+        rej = self.parser.signing.rejected
+        total = sum(rej.values())
+        if total == self._rejected_total:
+            return False
+        self._rejected_total = total
+        for reason in signing.REASONS:
+            new = rej[reason] - self._seen[reason]
+            if not new:
+                continue
+            self._seen[reason] = rej[reason]
+            self.counters[f"sig_{reason}"] += new
+            if reason not in self._logged_reasons:
+                self._logged_reasons.add(reason)
+                log.warning("vehicle %d: rejected a MAVLink frame from %s:%s: %s (signing on; counted as "
+                            "sig_%s, not logged again)", self.k + 1, addr[0], addr[1], reason, reason)
+        return True
 
     def error_received(self, exc) -> None:  # e.g. ICMP port unreachable from a closed client
         self.counters["send_errors"] += 1
@@ -136,6 +181,9 @@ class Link(asyncio.DatagramProtocol):
         sequence and send them batched exactly as ``write`` + ``flush`` would."""
         mav = self.mav
         n = len(frames)
+        if self.signed:  # same bytes as pymavlink's signed pack: flag, CRC again, link id, timestamp, signature
+            sg = mav.signing
+            frames = [signing.sign_frame(f, sg, CRC_EXTRA[f[7] | f[8] << 8 | f[9] << 16]) for f in frames]
         data = b"".join(frames)
         mav.seq = (mav.seq + n) % 256
         mav.total_packets_sent += n

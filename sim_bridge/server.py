@@ -50,7 +50,8 @@ class SimBridge:
     def __init__(self, formation, world=None, port_plan: PortPlan | None = None, speed: float = 1.0, *,
                  estimate_error: bool = True, delay: bool = True, camera: bool = True,
                  physics_hz: float = 250.0, peer_timeout_s: float = 3.0, host: str = "127.0.0.1",
-                 seed: int = 0, truth_link: bool = True):
+                 seed: int = 0, truth_link: bool = True, signing_key: bytes | None = None,
+                 signing_link_id: int = 0):
         if not (speed > 0 and math.isfinite(speed)):
             raise ValueError(f"speed: must be a positive number, got {speed!r}")
         self.formation = formation
@@ -69,6 +70,10 @@ class SimBridge:
         # estimate evaluation serves all messages due in that tick (<= 8 ms timing jitter)
         self._tele_every = max(1, int(round(physics_hz / 125.0)))
         self.peer_timeout_s = float(peer_timeout_s)
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"signing_key: must be 32 bytes, got {len(signing_key)}")
+        self.signing_key = signing_key  # MAVLink 2 signing of every vehicle link (docs/mavlink.md, Signing)
+        self.signing_link_id = int(signing_link_id)
         self.host = host
         self.counters: list[Counter] = [Counter() for _ in range(n)]
         self.t = 0.0
@@ -145,7 +150,8 @@ class SimBridge:
                                             (GCS_LINK, pp.vehicle_gcs(k), pp.gcs())):
                     _, proto = await loop.create_datagram_endpoint(
                         lambda kind=kind, remote=remote, k=k: Link(self.dispatch, k, kind, (self.host, remote),
-                                                                   self.counters[k], self.peer_timeout_s),
+                                                                   self.counters[k], self.peer_timeout_s,
+                                                                   self.signing_key, self.signing_link_id),
                         local_addr=(self.host, local))
                     pair.append(proto)
                 self.links.append(pair)
