@@ -245,7 +245,13 @@ class MavlinkVehicle:
 
     @property
     def description(self) -> str:
-        return f"waiting for HEARTBEAT of sysid {self.target_system} on {self.url}"
+        text = f"waiting for HEARTBEAT of sysid {self.target_system} on {self.url}"
+        if self.signing is not None:
+            r = rejections(self.link.mav.signing)
+            if r["unsigned"]:  # e.g. a PX4 without signing (docs/mavlink.md, Signing): it never signs
+                text += (f" (signing on: {r['unsigned']} unsigned frames rejected; does the autopilot have the "
+                         f"key and sign?)")
+        return text
 
     async def connect(self, timeout: float = 5.0):
         """The autopilot's HEARTBEAT (TimeoutError if none within ``timeout``)."""
