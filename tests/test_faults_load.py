@@ -1,0 +1,30 @@
+"""Load: the square at the field rate of 50 Hz (simulator and daemons in this process, pinned to
+one core) while a busy loop keeps the other core fully busy (benchmarks/load_faults.py, shorter).
+Asserted: no link loss declared, no offboard-loss failsafe, every daemon ends FLYING in OFFBOARD
+and exits 0; overruns, the longest tick and the longest setpoint-stream gap are printed (their
+figures on a quiet machine are in docs/faults.md)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("load_faults", ROOT / "benchmarks" / "load_faults.py")
+load_faults = importlib.util.module_from_spec(_spec)
+sys.modules["load_faults"] = load_faults  # dataclasses look their module up
+_spec.loader.exec_module(load_faults)
+
+
+@pytest.mark.timeout(200)
+async def test_50hz_loop_with_the_other_core_busy(tmp_path):
+    r = await load_faults.flight(12.0, True, tmp_path)
+    print(load_faults.line(r))
+    assert r["link_lost"] == 0 and r["failsafes"] == 0
+    assert r["exit_codes"] == [0, 0, 0, 0]
+    assert r["state_before_stop"] == ["flying"] * 4 and r["modes_before_stop"] == ["OFFBOARD"] * 4
+    assert r["longest_stream_gap_s"] < 1.0  # below COM_OF_LOSS_T: PX4 never saw the stream stop
+    assert min(r["ticks"]) > 0.5 * r["expected_ticks"]  # the loop ran (overruns are skipped ticks)
