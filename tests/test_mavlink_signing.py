@@ -298,3 +298,53 @@ async def test_unsigned_client_gets_nothing_done_but_signed_telemetry(signed_sim
         assert sim_rejections(sim, k)["unsigned"] >= 2
     finally:
         await link.close()
+
+
+# ---------------------------------------------------------------- the daemon from its config
+
+
+async def test_signed_daemons_fly_the_square_from_their_configs(port_plan, tmp_path):
+    """Four daemons whose configs set ``signing`` fly the square on the signed simulator; an attacker
+    floods a follower's vehicle port with unsigned and wrong-key setpoints meanwhile."""
+    from offboard.config import config_from_dict, swarm_documents
+    from offboard.daemon import Daemon
+    from offboard.safety import Mode
+    from sim_bridge.server import SimBridge
+
+    square = "configs/drones/px4-sitl/square.yaml"
+    f = load_formation(square)
+    key = write_key(tmp_path / "fleet.key")
+    docs = swarm_documents(square, port_offset=port_plan.offset, altitude=3.0, log_dir=str(tmp_path),
+                           extra={"bearings": {"max_age_s": 1.5}, "timeouts": {"link_loss_s": 5.0}}, rate_hz=25.0)
+    for i, d in enumerate(docs):
+        d["signing"] = {"key_file": str(key), "link_id": i + 1}
+    cfgs = [config_from_dict(d) for d in docs]
+    assert cfgs[0].signing.key_file == str(key) and cfgs[0].signing.timestamp_file is None
+    k = 3
+    a_none, a_wrong = Attacker(None), Attacker(WRONG)
+    async with SimBridge(f, None, port_plan, physics_hz=125.0, signing_key=KEY) as sim:
+        stop = asyncio.Event()
+        ds = [Daemon(c, start_at=time.time() + 10.0, duration=60.0, stop=stop) for c in cfgs]
+        tasks = [asyncio.create_task(d.run()) for d in ds]
+        try:
+            assert await sim.wait_for(lambda: all(d.sup.mode == Mode.FLYING for d in ds), 40.0), \
+                [d.sup.mode for d in ds]
+            p0 = sim.fleet.pos[k].copy()
+            port = ("127.0.0.1", port_plan.vehicle_offboard(k))
+            for _ in range(100):
+                for a in (a_none, a_wrong):
+                    a.send(port, a.mav.set_position_target_local_ned_encode(0, k + 1, 1, 1, 3527, 0, 0, 0,
+                                                                            0.0, 0.0, 3.0, 0, 0, 0, 0, 0))
+                await asyncio.sleep(0.01)
+            rej = sim_rejections(sim, k)
+            assert rej["unsigned"] >= 100 and rej["wrong_key"] >= 100, rej
+            assert sim.fleet.pos[k, 2] - p0[2] < 0.5  # 3 m/s down for 1 s would be 3 m (NED z)
+            assert all(d.sup.mode == Mode.FLYING for d in ds) and sim.mode(k) == "OFFBOARD"
+        finally:
+            stop.set()
+            results = await asyncio.gather(*tasks)
+            a_none.close()
+            a_wrong.close()
+    assert [r["exit_code"] for r in results] == [0] * f.n, results
+    assert all(sim_rejections(sim, j) == {r: 0 for r in signing.REASONS} for j in range(f.n) if j != k)
+    assert int((tmp_path / "fleet.key.timestamp").read_text()) > signing.signing_timestamp() - 100 * signing.UNITS_PER_S
