@@ -9,7 +9,9 @@ from __future__ import annotations
 import asyncio
 import os
 import socket
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -348,3 +350,32 @@ async def test_signed_daemons_fly_the_square_from_their_configs(port_plan, tmp_p
     assert [r["exit_code"] for r in results] == [0] * f.n, results
     assert all(sim_rejections(sim, j) == {r: 0 for r in signing.REASONS} for j in range(f.n) if j != k)
     assert int((tmp_path / "fleet.key.timestamp").read_text()) > signing.signing_timestamp() - 100 * signing.UNITS_PER_S
+
+
+ATTACKER = """\
+import os, socket, sys
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as m2
+from offboard.mavlink.signing import setup_signing
+host, port, target, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+for key in (None, bytes(range(1, 33))):
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=191)
+    if key is not None:
+        setup_signing(mav, key)
+    for _ in range(n):  # force-arm, then takeoff
+        s.sendto(mav.command_long_encode(target, 1, 400, 0, 1, 21196, 0, 0, 0, 0, 0).pack(mav), (host, port))
+        s.sendto(mav.command_long_encode(target, 1, 22, 0, 0, 0, 0, 0, 0, 0, 10).pack(mav), (host, port))
+"""
+
+
+async def test_attacker_process_cannot_arm_a_signed_vehicle(signed_sim, port_plan):
+    sim, k = signed_sim, 4
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", ATTACKER, "127.0.0.1", str(port_plan.vehicle_offboard(k)), str(k + 1), "200",
+        cwd=str(Path(__file__).resolve().parents[1]))
+    assert await asyncio.wait_for(proc.wait(), 30) == 0
+    await asyncio.sleep(0.5)
+    rej = sim_rejections(sim, k)
+    assert 200 <= rej["unsigned"] <= 400 and 200 <= rej["wrong_key"] <= 400, rej  # loopback may drop a few
+    assert not sim.armed(k) and sim.mode(k) == "HOLD" and sim.counters[k]["bad_frames"] == 0
