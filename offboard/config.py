@@ -117,8 +117,18 @@ class StartConfig:
 @dataclass(frozen=True)
 class BearingsConfig:
     source: Literal["udp", "sitl_camera"] = "udp"
-    host: str = "0.0.0.0"
+    host: str = spec("127.0.0.1", doc="address the bearing feed binds (loopback: only this machine can send; "
+                                      "docs/bearings.md, Security)")
     port: int = spec(15540, ge=1, le=65535)
+    allowed_senders: tuple[str, ...] = spec((), doc="source addresses or networks allowed to send bearings "
+                                                    "(empty: any that reaches host)")
+    key_file: str | None = spec(None, doc="HMAC-SHA256 key of this drone's bearing feed (mode 0600, relative to "
+                                          "this config file); null: frames are not authenticated")
+    require_auth: bool = spec(False, doc="reject bearing frames without a valid HMAC (needs key_file)")
+    replay_window_s: float = spec(2.0, gt=0, doc="authenticated frames: max |t - arrival| and seq must increase")
+    sender_rate_hz: float = spec(300.0, gt=0, doc="flood budget of a sender that has delivered a valid frame, "
+                                                  "datagrams/s")
+    unproven_rate_hz: float = spec(600.0, gt=0, doc="flood budget shared by all other senders, datagrams/s")
     max_age_s: float = spec(0.5, gt=0)
     max_future_s: float = spec(0.2, ge=0)
     gcs_url: str = spec("udpin://0.0.0.0:14550", doc="sitl_camera only: where the vehicles' GCS telemetry arrives")
@@ -197,6 +207,7 @@ class DroneConfig:
     formation_path: str = ""
     raw: dict = field(default_factory=dict, repr=False, compare=False)  # the validated document
     signing: SigningConfig = field(default_factory=SigningConfig)  # paths absolute
+    bearing_security: object = None  # BearingFeedSecurity of the udp feed (key path absolute)
 
     @property
     def is_leader(self) -> bool:
@@ -271,6 +282,27 @@ def _check_url(doc: LocatedYaml, fld: str, url: str) -> None:
         raise doc.error(fld, str(exc)) from None
 
 
+def _bearing_security(doc: LocatedYaml, b: BearingsConfig, base_dir: Path):
+    """The bearing feed's network settings, checked here so a bad address or key file is a config error."""
+    from .bearings.sources import BearingFeedSecurity, KeyFileError
+
+    key = b.key_file
+    if key is not None and not Path(key).is_absolute():
+        key = str(base_dir / key)
+    try:
+        sec = BearingFeedSecurity(host=b.host, allowed_senders=b.allowed_senders, key_file=key,
+                                  require_auth=b.require_auth, replay_window_s=b.replay_window_s,
+                                  sender_rate_hz=b.sender_rate_hz, unproven_rate_hz=b.unproven_rate_hz)
+        sec.load_key()
+    except KeyFileError as exc:
+        raise doc.error("bearings.key_file", str(exc)) from None
+    except ValueError as exc:
+        field_name, _, why = str(exc).partition(": ")
+        field_name = field_name if field_name.startswith("bearings.") else "bearings"
+        raise doc.error(field_name, why or str(exc)) from None
+    return sec
+
+
 def _check_signing(doc: LocatedYaml, sc: SigningConfig, vehicle: VehicleConfig, base_dir: Path) -> SigningConfig:
     """The signing section with its paths made absolute; the key file is loaded now (mode, owner, size)."""
     from .signing import KeyFileError, load_key
@@ -334,6 +366,7 @@ def build_config(doc: LocatedYaml, base_dir: Path) -> DroneConfig:
                                           f"outside the geofence z range [{lo[2]:g}, {hi[2]:g}]")
     if cf.bearings.source == "sitl_camera":
         _check_url(doc, "bearings.gcs_url", cf.bearings.gcs_url)
+    security = _bearing_security(doc, cf.bearings, base_dir)
     ref_cfg = cf.reference
     frame = ref_cfg.frame or f_file.frame
     ref = Reference(ref_cfg.profile, ref_cfg.velocity, ref_cfg.amplitude, ref_cfg.period_s)
@@ -348,7 +381,7 @@ def build_config(doc: LocatedYaml, base_dir: Path) -> DroneConfig:
         raise doc.error("log.rate_hz", f"{cf.log.rate_hz:g} exceeds control.rate_hz {control.rate_hz:g}")
     return DroneConfig(vehicle, formation, role, control, limits, geofence, cf.timeouts, cf.start, cf.bearings,
                        ref_cfg, ref, cf.on_stop, cf.log, doc.path, str(fpath), copy.deepcopy(doc.data),
-                       signing=signing)
+                       signing=signing, bearing_security=security)
 
 
 def load_config(path: str | Path) -> DroneConfig:

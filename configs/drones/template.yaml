@@ -50,8 +50,14 @@ start:
 bearings:
   source: udp                  # udp: wire-format datagrams (a camera, `offboard camera`, the simulator)
                                # sitl_camera: run the SITL virtual camera in this daemon
-  host: 0.0.0.0
+  host: 127.0.0.1              # bind address: loopback = only this machine can send (docs/bearings.md, Security)
   port: 15540                  # 15540 + instance for the simulator and `offboard camera`
+  allowed_senders: []          # source addresses/networks allowed to send, e.g. [192.168.1.20, 10.0.0.0/24]
+  key_file: null               # HMAC-SHA256 key (mode 0600): frames authenticated as in docs/bearings.md
+  require_auth: false          # reject frames without a valid HMAC (needs key_file)
+  replay_window_s: 2.0         # authenticated frames: |t - arrival| bound; seq must increase
+  sender_rate_hz: 300.0        # flood budget of a sender that delivered a valid frame, datagrams/s
+  unproven_rate_hz: 600.0      # flood budget shared by all other senders, datagrams/s
   max_age_s: 0.5               # older bearings are invalid
   max_future_s: 0.2            # bearings stamped further ahead are dropped
   gcs_url: udpin://0.0.0.0:14550   # sitl_camera only: where the vehicles' GCS telemetry arrives

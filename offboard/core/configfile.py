@@ -290,6 +290,10 @@ def _convert(tp, x, doc: LocatedYaml, fld: str, rules: Rules | None):
         if isinstance(x, str):
             return x
         raise _Bad(f"must be a string, got {show(x)}")
+    if (origin is tuple or tp is tuple) and args and args[0] is str:
+        if not (isinstance(x, (list, tuple)) and all(isinstance(v, str) for v in x)):
+            raise _Bad(f"must be a list of strings, got {show(x)}")
+        return tuple(x)
     if origin is tuple or tp is tuple:
         n = None if (not args or args[-1] is Ellipsis) else len(args)
         if not (isinstance(x, (list, tuple)) and all(_is_number(v) for v in x) and (n is None or len(x) == n)):
@@ -377,7 +381,7 @@ def _type_schema(tp, rules: Rules | None) -> dict:
     if tp in simple:
         return {"type": simple[tp]}
     if origin is tuple or tp is tuple:
-        out: dict = {"type": "array", "items": {"type": "number"}}
+        out: dict = {"type": "array", "items": {"type": "string" if args and args[0] is str else "number"}}
         if args and args[-1] is not Ellipsis:
             out.update(minItems=len(args), maxItems=len(args))
         return out

@@ -307,7 +307,7 @@ class Daemon:
         if b.source == "udp":
             from ..bearings.sources import UdpBearingSource
 
-            return UdpBearingSource(b.host, b.port, observer_id=self.id)
+            return UdpBearingSource.for_drone(self.cfg, self.cfg.bearing_security)
         from ..bearings.virtual_camera import SitlVirtualCamera
         from ..mavlink.url import parse_url
 

@@ -9,7 +9,7 @@ control:
   setpoint: velocity
   rate_hz: 50.0
   gains: {}
-bearings: {source: udp, host: 0.0.0.0, port: 15546}
+bearings: {source: udp, host: 127.0.0.1, port: 15546}
 start: {altitude: 5.0}
 reference: {profile: static}
 on_stop: hold
