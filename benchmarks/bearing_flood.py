@@ -286,18 +286,19 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
     n / (rate_x * CAMERA_HZ) seconds each, at the follower FOLLOWER."""
     import tempfile
 
-    from offboard.config import swarm_documents
+    from offboard.demo.setup import swarm_documents
     from offboard.formation import bearing_error, bearings
     from offboard.formation_file import load_formation
     try:
         from offboard.core.ports import PortPlan, find_free_offset
     except ImportError:
-        from offboard.ports import PortPlan, find_free_offset
+        from offboard.core.ports import PortPlan
+        from offboard.ports import find_free_offset
     from sim_bridge.server import SimBridge
     try:
         from sim_bridge.world_config import WorldConfig
     except ImportError:
-        from sim_bridge.world import WorldConfig
+        from sim_bridge.world_config import WorldConfig
 
     rate = rate_x * CAMERA_HZ
     window = n / rate

@@ -39,7 +39,7 @@ async def startup(formation: str, stagger: float, preload: list[str], timeout: f
     from offboard.demo.setup import (build_world, choose_port_offset, config_extra, leader_start_positions,
                                      load_formation_file, reference_document, resolve_formation,
                                      write_swarm_configs, PROFILE_REFERENCE)
-    from offboard.ports import PortPlan
+    from offboard.core.ports import PortPlan
     from sim_bridge.server import SimBridge
 
     ap = argparse.ArgumentParser()

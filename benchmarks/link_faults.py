@@ -36,12 +36,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from offboard.config import config_from_dict, swarm_documents  # noqa: E402
+from offboard.config import config_from_dict  # noqa: E402
+from offboard.demo.setup import swarm_documents  # noqa: E402
 from offboard.daemon import Daemon  # noqa: E402
 from offboard.faultrelay import FaultRelay, FaultSpec  # noqa: E402
 from offboard.formation import bearing_error, bearings  # noqa: E402
 from offboard.formation_file import load_formation  # noqa: E402
-from offboard.ports import PortPlan, find_free_offset  # noqa: E402
+from offboard.core.ports import PortPlan
+from offboard.ports import find_free_offset
 from offboard.safety import Mode  # noqa: E402
 
 SQUARE = ROOT / "configs" / "drones" / "px4-sitl" / "square.yaml"
@@ -100,7 +102,7 @@ async def fly_case(case: Case, plan: PortPlan, log_dir: Path, duration: float = 
     """Fly the square through faulty links; returns the case's figures (see the module doc).
     ``duration``: seconds flown after every daemon was FLYING (then all stop: HOLD)."""
     from sim_bridge.server import SimBridge
-    from sim_bridge.world import WorldConfig
+    from sim_bridge.world_config import WorldConfig
 
     if case.blackout_s > 0:  # time to rejoin (re-handshake ~10 s on a loaded machine) and settle again
         duration = max(duration, case.blackout_at + case.blackout_s + 25.0)

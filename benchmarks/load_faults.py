@@ -31,7 +31,8 @@ link_faults = importlib.util.module_from_spec(_spec)
 sys.modules["link_faults"] = link_faults  # dataclasses look their module up
 _spec.loader.exec_module(link_faults)
 
-from offboard.ports import PortPlan, find_free_offset  # noqa: E402
+from offboard.core.ports import PortPlan
+from offboard.ports import find_free_offset
 
 FIELD_RATE_HZ = 50.0
 

@@ -1,6 +1,6 @@
 """Offline simulation speed (issue 12): sim-seconds per wall-second, in one interleaved run, of
 (a) a plain vectorised numpy RK4 of the NDO backstepping law written below as a user would,
-(b) offboard/sim today (offboard.sim.simulator.simulate), (c) the compiled batch simulator
+(b) offboard/offline today (offboard.offline.simulator.simulate), (c) the compiled batch simulator
 (offboard.batch.simulate), with ratios against (a). Jobs: the cube (8 UAVs, 20 s) at dt 5e-4 and
 1e-3, 100 runs batched, 1,000 Monte-Carlo runs (random starts, bearing noise, disturbance), cost
 growth with agents (k-nearest formations up to 1,000 agents) and with runs. JIT compile time is
@@ -39,8 +39,8 @@ from offboard.batch.montecarlo import MonteCarloSpec, knn_formation, monte_carlo
 from offboard.control import EdgeSet, make_controller  # noqa: E402
 from offboard.core.motion import LeaderVelocity  # noqa: E402
 from offboard.core.plants import DoubleIntegrator  # noqa: E402
-from offboard.sim import simulator as numpy_sim  # noqa: E402
-from offboard.sim.scenario import load_scenario, scenario_paths  # noqa: E402
+from offboard.offline import simulator as numpy_sim  # noqa: E402
+from offboard.offline.scenario import load_scenario, scenario_paths  # noqa: E402
 
 GAINS = {"k1": 90, "k2": 10, "r": 100, "m1": 5, "m2": 2, "m3": 2, "m4": 2}
 console = Console()
@@ -176,7 +176,7 @@ def knn_case(n, seed=0):
 def compile_time() -> dict:
     """First-call time in a fresh process with an empty numba cache (compile), and with the cache."""
     code = ("import time; t = time.perf_counter(); import numpy as np; from offboard import batch; "
-            "from offboard.sim.scenario import load_scenario, scenario_paths; from offboard.control import EdgeSet, make_controller; "
+            "from offboard.offline.scenario import load_scenario, scenario_paths; from offboard.control import EdgeSet, make_controller; "
             "sc = load_scenario(scenario_paths()['case1_static']); e = EdgeSet.for_agents(sc.formation); "
             "t1 = time.perf_counter(); "
             "[batch.simulate(sc.formation, sc.plant, make_controller(law, e, {}, batch_shape=(B,)), e, sc.leader_velocity, "
@@ -232,7 +232,7 @@ def main(argv=None):
         with bar() as prog:
             for rep in range(2):
                 ta.append(cube.a(dt, T))
-                tb.append(cube.b(dt, T, tracked(prog, f"offboard/sim cube dt {dt:g} ({rep + 1}/2)")))
+                tb.append(cube.b(dt, T, tracked(prog, f"offboard/offline cube dt {dt:g} ({rep + 1}/2)")))
                 tc += [cube.c(dt, T, parallel=False)[0] for _ in range(2)]
         row(f"cube 8 UAVs {T:g} s dt {dt:g} 1 run", T / min(ta), T / min(tb), T / min(tc), "best of 2 / 2 / 4")
     out["single_run"] = rows[-2:]
@@ -243,7 +243,7 @@ def main(argv=None):
     Tab, T = 2.0 * q, 20.0 * q
     with bar() as prog:
         ta = c100.a(dt, Tab)
-        tb = c100.b(dt, Tab, tracked(prog, "offboard/sim 100 runs"))
+        tb = c100.b(dt, Tab, tracked(prog, "offboard/offline 100 runs"))
         tser, _ = c100.c(dt, T, tracked(prog, "batch 100 runs, 1 thread"), parallel=False)
         tpar, _ = c100.c(dt, T, tracked(prog, f"batch 100 runs, {numba.get_num_threads()} threads"), parallel=True)
     row(f"cube 100 runs dt {dt:g}, 1 thread", B * Tab / ta, B * Tab / tb, B * T / tser, f"(a), (b) timed on {Tab:g} s")
@@ -297,7 +297,7 @@ def main(argv=None):
             prog.advance(task)
     out["growth_agents"] = growth_n
     t = Table(title="cost per control step vs agents (1 run, dt 1e-3)")
-    for col in ("agents", "directed edges", "plain numpy us", "offboard/sim us", "batch us", "batch ns/edge", "batch/plain"):
+    for col in ("agents", "directed edges", "plain numpy us", "offboard/offline us", "batch us", "batch ns/edge", "batch/plain"):
         t.add_column(col, justify="right")
     for g in growth_n:
         t.add_row(str(g["agents"]), str(g["edges"]), f"{g['us_per_step_plain']:.0f}",
@@ -333,7 +333,7 @@ def main(argv=None):
     console.print(t)
 
     t = Table(title="sim-seconds per wall-second (ratios against the plain numpy RK4)")
-    for col in ("job", "(a) plain numpy", "(b) offboard/sim", "(c) batch", "(b)/(a)", "(c)/(a)", "note"):
+    for col in ("job", "(a) plain numpy", "(b) offboard/offline", "(c) batch", "(b)/(a)", "(c)/(a)", "note"):
         t.add_column(col)
     for job, a, b, c, note in rows:
         t.add_row(job, f"{a:.3g}" if a else "-", f"{b:.3g}" if b else "-", f"{c:.4g}" if c else "-",
@@ -358,7 +358,7 @@ def plot(out, path):
     n = [x["agents"] for x in g]
     ax1.loglog(n, [x["us_per_step_plain"] for x in g], "o-", label="(a) plain numpy RK4")
     sim = [(x["agents"], x["us_per_step_sim"]) for x in g if x["us_per_step_sim"]]
-    ax1.loglog(*zip(*sim), "s-", label="(b) offboard/sim")
+    ax1.loglog(*zip(*sim), "s-", label="(b) offboard/offline")
     ax1.loglog(n, [x["us_per_step_batch"] for x in g], "^-", label="(c) batch (numba, 1 thread)")
     ax1.set_xlabel("agents (k-nearest formation, ~4.8 directed edges per agent)")
     ax1.set_ylabel("wall time per control step (us)")

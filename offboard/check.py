@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import numpy as np
 
-from .core.configfile import ConfigError, LocatedYaml
+from .configfile import ConfigError, LocatedYaml
 from .formation import Formation
 from .formation_file import load_formation
 

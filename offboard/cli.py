@@ -9,8 +9,8 @@ import sys
 
 SUBCOMMANDS = {
     "check": ("offboard.check", "validate a formation file or a drone config"),
-    "reproduce": ("offboard.sim.reproduce", "reproduce the paper's simulation section"),
-    "sim": ("offboard.sim.world_adapter", "run the MAVLink multi-vehicle simulator"),
+    "reproduce": ("offboard.offline.reproduce", "reproduce the paper's simulation section"),
+    "sim": ("offboard.offline.world_adapter", "run the MAVLink multi-vehicle simulator"),
     "run": ("offboard.daemon_cli", "run the per-drone formation daemon from a config"),
     "plot": ("offboard.plot", "plot flight logs"),
     "demo": ("offboard.demo.cli", "fly a formation in the built-in simulator, one daemon per drone"),

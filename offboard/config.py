@@ -1,7 +1,7 @@
 """Per-drone field configuration: one YAML file per drone -> a frozen ``DroneConfig``.
 
 The document is the frozen dataclass ``ConfigFile`` (its sections are the dataclasses below, the
-only place the defaults and ranges are written); ``offboard.core.configfile.build`` checks types,
+only place the defaults and ranges are written); ``offboard.configfile.build`` checks types,
 ranges and unknown keys, then semantic checks follow (the formation loads, the vehicle is in it,
 its role agrees, the URL parses, the fence contains the climb, the gains are valid for the law ...).
 Every error is one ``ConfigError`` line ``file:line: field: what``. The JSON Schema
@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .core.configfile import ConfigError, LocatedYaml, Rule, build, json_schema, spec
+from .configfile import ConfigError, LocatedYaml, Rule, build, json_schema, spec
 from .formation import Formation
 from .formation_file import load_formation
 from .reference import ENU_TO_NED, Reference
@@ -392,15 +392,6 @@ def load_config(path: str | Path) -> DroneConfig:
 def config_from_dict(data: dict, base_dir: str | Path = ".", source: str = "<memory>") -> DroneConfig:
     """The same validation for a document built in memory (relative paths against ``base_dir``)."""
     return build_config(LocatedYaml.from_data(copy.deepcopy(data), source), Path(base_dir))
-
-
-def __getattr__(name: str):
-    """The swarm-config generator moved to offboard/demo/setup.py (issue 10); shim removed in the final pass."""
-    if name in ("swarm_documents", "swarm_configs", "write_swarm_configs"):
-        from .demo import setup
-
-        return getattr(setup, name)
-    raise AttributeError(f"module 'offboard.config' has no attribute {name!r}")
 
 
 def dataclass_field_names(cls) -> list[str]:

@@ -43,7 +43,7 @@ async def _serve(cfg, args) -> dict:
 def run(args) -> int:
     from .config import load_config
     from .daemon import summary_line
-    from .yamlfile import ConfigError
+    from offboard.configfile import ConfigError
 
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

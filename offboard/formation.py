@@ -16,7 +16,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .core.configfile import ConfigError
+from .configfile import ConfigError
 
 FRAMES = ("ned", "enu")
 # ENU <-> NED is the same involution: (x, y, z) -> (y, x, -z).

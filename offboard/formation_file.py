@@ -1,6 +1,6 @@
 """Formation files (YAML) -> validated ``Formation``. See docs/formations.md for the format.
 
-Read with the one config mechanism (``offboard.core.configfile``); every error is a
+Read with the one config mechanism (``offboard.configfile``); every error is a
 ``FormationError`` (a ``ConfigError``) naming ``file:line: field``."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .core.configfile import ConfigError, LocatedYaml, show
+from .configfile import ConfigError, LocatedYaml, show
 from .formation import Formation, FormationError, make_formation
 
 KNOWN_KEYS = {"name", "description", "frame", "agents", "leaders", "edges", "normalize",

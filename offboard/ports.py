@@ -6,11 +6,9 @@ from __future__ import annotations
 import random
 import socket
 
-# moved to offboard.core.ports (issue 10); shim removed in the final pass
-from offboard.core.ports import *  # noqa: F401,F403
-from offboard.core.ports import (  # noqa: F401
-    CAMERA_BASE, GCS_PORT, GCS_VEHICLE_BASE, OFFBOARD_CLIENT_BASE, OFFBOARD_VEHICLE_BASE, TRUTH_BASE,
-    CustomPortPlan, PortPlan)
+from offboard.core.ports import PortPlan
+
+
 
 
 def udp_port_free(port: int, host: str = "127.0.0.1") -> bool:

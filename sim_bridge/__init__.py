@@ -7,3 +7,5 @@ arming, failsafes), ``params`` (PARAM protocol); ``dynamics``, ``position_contro
 ``estimator``, ``camera``, ``parts`` (the numeric model); ``world_config``, ``world_loader`` (world
 files). It imports only offboard.core and offboard.formation (tests/test_architecture.py).
 """
+import offboard  # noqa: F401  (sets MAVLINK20 before any pymavlink import)
+

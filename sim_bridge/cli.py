@@ -1,5 +1,5 @@
 """``python -m sim_bridge`` (and, with paper scenario files too, ``offboard sim``:
-offboard/sim/world_adapter.py): run the PX4-like MAVLink multi-vehicle simulator until SIGINT/SIGTERM."""
+offboard/offline/world_adapter.py): run the PX4-like MAVLink multi-vehicle simulator until SIGINT/SIGTERM."""
 
 from __future__ import annotations
 

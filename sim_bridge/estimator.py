@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_bridge.physics import Setpoint, SetpointKind, as_kind
+from sim_bridge.dynamics import Setpoint, SetpointKind, as_kind
 
 
 def _check_nonneg(obj, names) -> None:

@@ -14,9 +14,7 @@ caller falls back to pymavlink's parser (which then counts or handles whatever i
 
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MAVLINK20", "1")
 
 import re
 import struct

@@ -7,21 +7,19 @@ simulator recovers). Datagrams are handled in the protocol callbacks; no threads
 
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MAVLINK20", "1")
 
-import asyncio  # noqa: E402
-import logging  # noqa: E402
-import math  # noqa: E402
-import socket  # noqa: E402
-import time  # noqa: E402
-from collections import Counter  # noqa: E402
+import asyncio
+import logging
+import math
+import socket
+import time
+from collections import Counter
 
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from offboard import signing  # noqa: E402
-from sim_bridge.framing import decode_set_position_target_local_ned  # noqa: E402
+from offboard import signing
+from sim_bridge.framing import decode_set_position_target_local_ned
 
 log = logging.getLogger("sim_bridge.links")
 

@@ -8,9 +8,7 @@ several PX4 SITL instances. GLOBAL_POSITION_INT is home lat/lon/alt plus that lo
 
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MAVLINK20", "1")
 
 import math
 from functools import cached_property

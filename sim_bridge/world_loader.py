@@ -27,7 +27,7 @@ params: {COM_OBL_RC_ACT: 5}               # PX4 parameters at start, every vehic
 ```
 
 Examples: configs/worlds/. Paper scenario files (configs/scenarios/) are adapted on the offline
-side (offboard/sim/world_adapter.py, used by ``offboard sim``).
+side (offboard/offline/world_adapter.py, used by ``offboard sim``).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.core.configfile import ConfigError, LocatedYaml, build
+from offboard.configfile import ConfigError, LocatedYaml, build
 from offboard.core.layout import shape_ned, spawn_layout
 from offboard.core.plants import build_plant
 from offboard.core.rotation import enu_to_ned
@@ -117,7 +117,7 @@ def _per_agent(y: LocatedYaml, fld: str, raw, ids) -> dict:
 def load_world(path: str | Path, formation: Formation) -> WorldConfig:
     """The world of a world file for ``formation``'s agents; ConfigError naming ``file:line: field``.
     A paper scenario file (configs/scenarios/) is not a world file: ``offboard sim`` adapts it
-    (offboard/sim/world_adapter.py)."""
+    (offboard/offline/world_adapter.py)."""
     y = LocatedYaml(path)
     data = y.data if y.data is not None else {}
     if not isinstance(data, dict):

@@ -5,7 +5,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
 
-from offboard.ports import PortPlan, find_free_offset
+from offboard.core.ports import PortPlan
+from offboard.ports import find_free_offset
 
 
 @pytest.fixture

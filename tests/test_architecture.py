@@ -3,7 +3,7 @@ every module of offboard/ and sim_bridge/ (also those inside functions), read wi
 modules importing the simulator's server really loads.
 
 - sim_bridge (the other side of the wire) never imports the daemon, the MAVLink link, the
-  controllers, the offline runner (offboard.sim) or the demo, directly or through another module.
+  controllers, the offline runner (offboard.offline) or the demo, directly or through another module.
 - offboard/core (the I/O-free foundation of both sides) imports none of those, nor sim_bridge,
   nor I/O (sockets, asyncio, pymavlink, MAVSDK, processes, YAML), nor opens files.
 - offboard/control (the control laws) imports no I/O.
@@ -20,15 +20,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("offboard", "sim_bridge")
 
-CONTROL_SIDE = ("offboard.daemon", "offboard.daemon_cli", "offboard.mavlink", "offboard.control", "offboard.sim",
-                "offboard.demo", "offboard.swarm")
+CONTROL_SIDE = ("offboard.daemon", "offboard.daemon_cli", "offboard.mavlink", "offboard.control", "offboard.offline",
+                "offboard.demo")
 IO = ("socket", "asyncio", "selectors", "subprocess", "multiprocessing", "threading", "pymavlink", "mavsdk",
       "serial", "yaml", "urllib", "http", "requests", "shutil", "tempfile", "sqlite3")
 FILE_CALLS = {"open", "read_text", "read_bytes", "write_text", "write_bytes"}  # open() or Path I/O
 
 # The config mechanism (issue 10) is placed in the core by design; it is the one module there that
 # reads files (YAML with line numbers). Everything else in the core stays I/O-free.
-CORE_IO_ALLOWED = {"offboard.core.configfile": {"yaml", "file"}}
+CORE_IO_ALLOWED: dict = {}  # the core reads no file (offboard/configfile.py, the config loader, is outside it)
 
 RULES = {  # importer prefix -> forbidden import prefixes
     "sim_bridge": CONTROL_SIDE,
@@ -148,9 +148,9 @@ def test_the_scan_sees_the_real_modules():
     assert any(m == "sim_bridge.links" for m, _ in imports("sim_bridge.server", MODULES["sim_bridge.server"]))
     rel = {m for m, _ in imports("offboard.core.camera_model", MODULES["offboard.core.camera_model"])}
     assert "offboard.core.rotation" in rel  # "from . import rotation" resolved
-    # the closure follows lazy imports: the old sim_bridge/world.py -> offboard.sim.scenario chain
+    # the closure follows lazy imports: the old sim_bridge/world.py -> offboard.offline.scenario chain
     # reached the controllers (scenario.py imports offboard.control.gains inside a function)
-    assert "offboard.control" in reach("offboard.sim.scenario")
+    assert "offboard.control" in reach("offboard.offline.scenario")
 
 
 def test_the_scan_catches_a_forbidden_import(tmp_path, monkeypatch):

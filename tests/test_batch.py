@@ -1,4 +1,4 @@
-"""The compiled batch simulator (offboard/batch/) against the numpy path (offboard/sim/simulator.py):
+"""The compiled batch simulator (offboard/batch/) against the numpy path (offboard/offline/simulator.py):
 same inputs, same SimResult, equal to 1e-9; plus properties of its own (convergence, errors)."""
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from offboard.batch.montecarlo import MonteCarloSpec, monte_carlo_inputs, random
 from offboard.control import EdgeSet, make_controller
 from offboard.core.motion import LeaderVelocity
 from offboard.core.plants import DoubleIntegrator, PaperPlant, step_disturbance
-from offboard.sim import simulator as numpy_sim
-from offboard.sim.scenario import load_scenario, scenario_paths
-from offboard.sim.sweep import union
+from offboard.offline import simulator as numpy_sim
+from offboard.offline.scenario import load_scenario, scenario_paths
+from offboard.offline.sweep import union
 
 FIELDS = ("t", "p", "v", "u", "v0", "bearing_error", "peak_u", "min_distance")
 GAINS = {"ndo_backstepping": {"k1": 90, "k2": 10, "r": 100, "m1": 5, "m2": 2, "m3": 2, "m4": 2},

@@ -5,8 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from offboard.bearings import BearingBook, BearingMeasurement
-from offboard.bearings import attitude as att
-from offboard.bearings.attitude import AttitudeHistory
+from offboard.core import rotation as att
+from offboard.core.rotation import AttitudeHistory
 from offboard.bearings.book import DROP_REASONS
 
 NOW = 1_765_678_000.0

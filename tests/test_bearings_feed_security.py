@@ -221,7 +221,8 @@ def test_flood_budget_keeps_a_proven_sender_whole_and_counts_every_datagram():
 
 
 def test_for_drone_builds_the_feed_of_a_drone_config():
-    from offboard.config import config_from_dict, swarm_documents
+    from offboard.config import config_from_dict
+    from offboard.demo.setup import swarm_documents
 
     doc = swarm_documents(ROOT / "configs" / "drones" / "px4-sitl" / "square.yaml", port_offset=7)[2]
     cfg = config_from_dict(doc)

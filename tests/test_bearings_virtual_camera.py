@@ -13,8 +13,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from offboard.bearings import UdpBearingSource, decode
-from offboard.bearings import attitude as att
-from offboard.bearings.camera_model import CameraParams
+from offboard.core import rotation as att
+from offboard.core.camera_model import CameraParams
 from offboard.bearings.virtual_camera import GeoReference, SitlVirtualCamera
 from offboard.formation_file import load_formation
 from conftest import full_frame

@@ -14,7 +14,7 @@ import yaml
 
 from offboard.config import DAEMON_GAINS, SCHEMA_PATH, SECTIONS, config_from_dict, load_config, schema
 from offboard.demo.setup import swarm_configs, swarm_documents, write_swarm_configs
-from offboard.core.configfile import ConfigError
+from offboard.configfile import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 CUBE = ROOT / "configs" / "formations" / "cube.yaml"

@@ -1,4 +1,4 @@
-"""offboard/core/configfile.py: YAML with line numbers, one ConfigError, frozen dataclasses built from
+"""offboard/configfile.py: YAML with line numbers, one ConfigError, frozen dataclasses built from
 mappings with their types and ranges checked, the JSON Schema derived from the same dataclasses."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from typing import Literal
 
 import pytest
 
-from offboard.core.configfile import ConfigError, LocatedYaml, Rule, build, json_schema, show, spec
+from offboard.configfile import ConfigError, LocatedYaml, Rule, build, json_schema, show, spec
 
 
 @dataclass(frozen=True)

@@ -31,14 +31,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offboard.config import config_from_dict, swarm_documents, write_swarm_configs
+from offboard.config import config_from_dict
+from offboard.demo.setup import swarm_documents, write_swarm_configs
 from offboard.daemon import Daemon
 from offboard.flightlog import read_log
 from offboard.formation import bearing_error, bearings
 from offboard.formation_file import load_formation
 from offboard.safety import Mode
 from sim_bridge.server import SimBridge
-from sim_bridge.world import WorldConfig
+from sim_bridge.world_config import WorldConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 PENTAGON = ROOT / "configs" / "formations" / "pentagon.yaml"

@@ -14,12 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offboard.config import config_from_dict, load_config, swarm_documents
+from offboard.config import config_from_dict, load_config
+from offboard.demo.setup import swarm_documents
 from offboard.daemon import Daemon
 from offboard.flightlog import read_log
 from offboard.formation_file import load_formation
 from offboard.safety import Mode
-from offboard.yamlfile import ConfigError
+from offboard.configfile import ConfigError
 from sim_bridge.server import SimBridge
 
 ROOT = Path(__file__).resolve().parents[1]

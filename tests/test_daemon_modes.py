@@ -39,12 +39,13 @@ import numpy as np
 import pytest
 import yaml
 
-from offboard.config import config_from_dict, swarm_documents
+from offboard.config import config_from_dict
+from offboard.demo.setup import swarm_documents
 from offboard.flightlog import read_log
 from offboard.formation import bearing_error, bearings
 from offboard.formation_file import load_formation
 from offboard.reference import LeaderTracker
-from sim_bridge.physics import SetpointKind
+from sim_bridge.dynamics import SetpointKind
 from sim_bridge.server import SimBridge
 from test_daemon_flight import (PENTAGON, PENTAGON_SCALE, PHYSICS_HZ, TEST_EXTRA, TEST_RATE_HZ, fly_swarm,
                                 perturbed_world)

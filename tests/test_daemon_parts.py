@@ -101,7 +101,8 @@ async def test_sitl_camera_source_is_built_from_the_config(tmp_path):
     import socket
 
     from offboard.bearings.virtual_camera import SitlVirtualCamera
-    from offboard.config import config_from_dict, swarm_documents
+    from offboard.config import config_from_dict
+    from offboard.demo.setup import swarm_documents
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -123,7 +124,7 @@ def test_offboard_run_reports_a_taken_port(tmp_path, capsys):
 
     import yaml
 
-    from offboard.config import swarm_documents
+    from offboard.demo.setup import swarm_documents
     from offboard.daemon_cli import add_arguments, run
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -11,7 +11,8 @@ from offboard.demo import (DemoError, Trace, agent_bearing_errors, choose_port_o
                            follower_table, formation_targets, resolve_formation, spawn_positions, table_text,
                            write_figures, write_table_csv)
 from offboard.formation_file import load_formation
-from offboard.ports import PortPlan, find_free_offset
+from offboard.core.ports import PortPlan
+from offboard.ports import find_free_offset
 
 
 def _cube():

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from offboard.ports import PortPlan, find_free_offset
+from offboard.core.ports import PortPlan
+from offboard.ports import find_free_offset
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("link_faults", ROOT / "benchmarks" / "link_faults.py")

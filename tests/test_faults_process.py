@@ -28,13 +28,14 @@ import numpy as np
 import pytest
 import yaml
 
-from offboard.config import config_from_dict, swarm_documents
+from offboard.config import config_from_dict
+from offboard.demo.setup import swarm_documents
 from offboard.daemon import Daemon
 from offboard.flightlog import read_log
 from offboard.formation_file import load_formation
 from offboard.safety import Mode
 from sim_bridge.server import SimBridge
-from sim_bridge.world import WorldConfig
+from sim_bridge.world_config import WorldConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 SQUARE = ROOT / "configs" / "drones" / "px4-sitl" / "square.yaml"

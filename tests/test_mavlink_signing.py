@@ -308,7 +308,8 @@ async def test_unsigned_client_gets_nothing_done_but_signed_telemetry(signed_sim
 async def test_signed_daemons_fly_the_square_from_their_configs(port_plan, tmp_path):
     """Four daemons whose configs set ``signing`` fly the square on the signed simulator; an attacker
     floods a follower's vehicle port with unsigned and wrong-key setpoints meanwhile."""
-    from offboard.config import config_from_dict, swarm_documents
+    from offboard.config import config_from_dict
+    from offboard.demo.setup import swarm_documents
     from offboard.daemon import Daemon
     from offboard.safety import Mode
     from sim_bridge.server import SimBridge

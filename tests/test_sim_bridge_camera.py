@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from offboard.bearings.wire import decode
+from offboard.core.bearing_wire import decode
 from offboard.formation import bearings
 from offboard.formation_file import load_formation
 from sim_bridge.camera import Camera, CameraParams, perturb

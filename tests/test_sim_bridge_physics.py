@@ -9,7 +9,7 @@ import pytest
 
 from offboard.formation_file import load_formation
 from offboard.core.plants import build_plant
-from offboard.yamlfile import ConfigError
+from offboard.configfile import ConfigError
 from sim_bridge.estimator import DelayLine, DelayParams, EstimateModel, EstimateParams, compose
 from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind, quaternion_to_rotation
 from sim_bridge.position_control import G, VehicleLimits

@@ -17,10 +17,10 @@ import pytest
 from test_sim_bridge_client import Client, main_mode, trio
 
 from offboard.formation_file import load_formation
-from offboard.sim.scenario import load_scenario
-from offboard.yamlfile import ConfigError
+from offboard.offline.scenario import load_scenario
+from offboard.configfile import ConfigError
 from sim_bridge.server import SimBridge
-from offboard.sim.world_adapter import is_paper_scenario, load_world, world_from_scenario
+from offboard.offline.world_adapter import is_paper_scenario, load_world, world_from_scenario
 from sim_bridge.world_config import WorldConfig, geodetic_to_ned
 
 ROOT = Path(__file__).resolve().parents[1]

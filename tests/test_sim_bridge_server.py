@@ -419,7 +419,7 @@ async def test_several_vehicles_fly_independently(tmp_path, port_plan):
 
 
 async def test_camera_datagrams_and_truthful_telemetry_without_estimate_error(tmp_path, port_plan):
-    from offboard.bearings.wire import decode
+    from offboard.core.bearing_wire import decode
     f = trio(tmp_path)
     cams = []
     for k in range(3):

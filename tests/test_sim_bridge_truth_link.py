@@ -161,7 +161,7 @@ async def test_offboard_camera_truth_bearings_from_the_simulator(tmp_path):
 def test_world_yaml_ground_points_in_formation_order(tmp_path):
     import pytest
 
-    from offboard.core.configfile import ConfigError
+    from offboard.configfile import ConfigError
     _, f = _formation(tmp_path)
     p = tmp_path / "w.yaml"
     p.write_text("spawn: {positions: [[4, 0], [4, 4, 0], [-2, 5]]}\nparams: {COM_OBL_RC_ACT: 5, MPC_XY_VEL_MAX: 8}\n")

@@ -10,7 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from offboard.core.configfile import ConfigError
+from offboard.configfile import ConfigError
 from offboard.sweep.run import run_sweep
 from offboard.sweep.spec import expand, load_spec
 from offboard.sweep.task import Task, make_tasks, simulate_task
@@ -98,7 +98,7 @@ def test_perfect_camera_is_the_simulators_own_bearings(small_spec):
     from offboard.control import EdgeSet, make_controller
     from offboard.core.motion import LeaderVelocity
     from offboard.core.plants import DoubleIntegrator
-    from offboard.sim.simulator import simulate
+    from offboard.offline.simulator import simulate
     from offboard.sweep.task import random_start
 
     task = make_tasks(small_spec)[0]
@@ -151,11 +151,11 @@ def test_cli_reports_a_bad_spec_in_one_line(tmp_path, capsys):
 
 
 def test_progress_and_status_line_off_a_terminal():
-    from offboard.sim.progress import Progress, StatusLine
+    from offboard.offline.progress import Progress, StatusLine
 
     s = io.StringIO()
     bar = Progress("case3 [bearing_pd]", 1, stream=s)  # brackets are text, not rich markup
-    bar.total = 8                      # the callers in offboard/sim reassign total
+    bar.total = 8                      # the callers in offboard/offline reassign total
     for k in range(9):
         bar.update(k)
     assert bar.close() >= 0

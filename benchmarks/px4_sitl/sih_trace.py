@@ -72,7 +72,7 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
 
 
 def export(raw: pathlib.Path, prefix: str) -> None:
-    from offboard.geodesy import GeoReference
+    from offboard.core.geodesy import GeoReference
     raw = pathlib.Path(raw)
     meta = json.loads((raw / "meta.json").read_text())
     lpn = _num(raw / "lpn.csv")
@@ -204,7 +204,7 @@ class RecordedBias:
 
 def tilt_acceleration(att: np.ndarray) -> np.ndarray:
     """Horizontal thrust acceleration (m, 2) NED per unit vertical thrust g of roll, pitch, yaw (m, 3)."""
-    from sim_bridge.physics import G
+    from sim_bridge.dynamics import G
     r, p, y = att.T
     zb = np.column_stack([np.cos(y) * np.sin(p) * np.cos(r) + np.sin(y) * np.sin(r),
                           np.sin(y) * np.sin(p) * np.cos(r) - np.cos(y) * np.sin(r), np.cos(p) * np.cos(r)])
@@ -220,7 +220,7 @@ def tilt_error_acceleration(tr: Trace) -> np.ndarray:
 
 
 class RecordedDisturbance:
-    """A plant (offboard.sim.plants interface) adding each trace's tilt_error_acceleration to the
+    """A plant (offboard.offline.plants interface) adding each trace's tilt_error_acceleration to the
     thrust: the acceleration error PX4's attitude estimate causes, replayed."""
 
     def __init__(self, traces: list[Trace], t_start: float, dt: float, steps: int):
@@ -236,7 +236,7 @@ class RecordedDisturbance:
 
 def setpoint_of(s: Segment):
     from sim_bridge.estimator import kinds_of
-    from sim_bridge.physics import Setpoint, SetpointKind
+    from sim_bridge.dynamics import Setpoint, SetpointKind
     kind = SetpointKind(int(kinds_of(np.r_[s.sp, np.nan, np.nan][None])[0]))
     part = lambda v: v.copy() if np.isfinite(v).any() else None  # noqa: E731
     return Setpoint(kind, part(s.sp[0:3]), part(s.sp[3:6]), part(s.sp[6:9]))
@@ -251,7 +251,7 @@ def replay(traces: list[Trace], limits=None, delay=None, dt: float = 0.004, reco
     recorded attitude-estimate error (RecordedDisturbance). Returns per trace (pos, vel) at the
     trace's t (NaN outside [t_start, t_stop])."""
     from sim_bridge.estimator import DelayLine, DelayParams
-    from sim_bridge.physics import Fleet, VehicleLimits
+    from sim_bridge.dynamics import Fleet, VehicleLimits
     limits = limits or VehicleLimits()
     delay = delay or DelayParams()
     n = len(traces)
@@ -389,7 +389,7 @@ def previous_model():
     import dataclasses
 
     from sim_bridge.estimator import DelayParams, EstimateParams
-    from sim_bridge.physics import VehicleLimits
+    from sim_bridge.dynamics import VehicleLimits
     return (VehicleLimits(tilt_delay_s=0.0, tilt_time_constant=0.05),
             DelayParams(delay_s_xy=0.15, delay_s_z=0.03),
             dataclasses.replace(EstimateParams.sih_hover(), pos_bias_sigma_m=0.15, height_extra=3.0, pos_bias_tau_s=30.0, pos_offset_sigma_m=0.0,

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from metrics import trial_metrics  # noqa: E402
 
 from offboard import px4_sitl  # noqa: E402
-from offboard.config import swarm_documents  # noqa: E402
+from offboard.demo.setup import swarm_documents  # noqa: E402
 from offboard.ports import find_free_offset  # noqa: E402
 
 

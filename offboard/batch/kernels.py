@@ -1,5 +1,5 @@
 """Compiled (numba) closed-loop step over runs x agents x edges: a second implementation of the
-numpy path (offboard/sim/simulator.py + offboard/control/), validated against it to 1e-9
+numpy path (offboard/offline/simulator.py + offboard/control/), validated against it to 1e-9
 (tests/test_batch.py). Every formula below mirrors one in the numpy code, in the same order:
 
 - bearings and ``EdgeSet.sanitize`` (edges.py), bearing noise (inputs.py, hashed or a table);

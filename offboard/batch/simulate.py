@@ -1,11 +1,11 @@
-"""``simulate``: the numpy simulator's inputs and result (offboard.sim.simulator), run by the compiled
+"""``simulate``: the numpy simulator's inputs and result (offboard.offline.simulator), run by the compiled
 kernel (kernels.py). Same call, same ``SimResult``; equal to the numpy path to 1e-9 (tests/test_batch.py).
 
 Supported: laws ``ndo_backstepping`` (NDOBacksteppingController, every gain and protection) and
 ``bearing_pd`` (BearingOnlyPD), optionally wrapped in ``NoisyBearings``; plants ``DoubleIntegrator``
 and ``PaperPlant`` (f: none / paper / parameter perturbation; b: identity / cos + u) with no, step,
 sinusoid or ``RandomDisturbance`` disturbances; ``LeaderVelocity`` leaders; fixed-step RK4;
-``groups``. Anything else raises ValueError naming it (use offboard.sim.simulator there).
+``groups``. Anything else raises ValueError naming it (use offboard.offline.simulator there).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from ..core.motion import LeaderVelocity
 from ..core.plants import (DoubleIntegrator, PaperF, PaperPlant, ParameterPerturbationF, SinusoidDisturbance,
                            StepDisturbance, cos_plus_identity, identity, no_disturbance)
 from ..formation import Formation, bearing_error, bearings
-from ..sim.simulator import SimResult, _group_layout, _steps
+from ..offline.simulator import SimResult, _group_layout, _steps
 from . import kernels as K
 from .inputs import NoisyBearings, RandomDisturbance
 
@@ -46,7 +46,7 @@ def _law(controller, Tc: float):
         gains[K.AMAX] = _limit(gn.max_accel)
         return K.LAW_PD, gains, np.zeros((0, 6))
     raise ValueError(f"offboard.batch.simulate: law {type(controller).__name__} is not compiled "
-                     "(ndo_backstepping and bearing_pd are); use offboard.sim.simulator.simulate")
+                     "(ndo_backstepping and bearing_pd are); use offboard.offline.simulator.simulate")
 
 
 def _plant(plant, B: int, nf: int, d: int):
@@ -97,11 +97,11 @@ def simulate(formation: Formation, plant, controller, edges, leader_velocity: Le
              log_interval: float = 0.01, integrator: str = "rk4", progress=None, groups=None,
              alphadot: str = "differentiated", parallel: bool | None = None, chunk_steps: int = 2000,
              **ivp_options) -> SimResult:
-    """offboard.sim.simulator.simulate, compiled. Extra: ``parallel`` (None: threads over runs when
+    """offboard.offline.simulator.simulate, compiled. Extra: ``parallel`` (None: threads over runs when
     B > 1), ``chunk_steps`` control steps per kernel call (``progress(done, total)`` between calls).
     ``controller`` gives the law and gains only: the kernel starts from the state ``reset(v)`` gives."""
     if integrator != "rk4" or ivp_options:
-        raise ValueError("offboard.batch.simulate: only integrator='rk4' is compiled; use offboard.sim.simulator")
+        raise ValueError("offboard.batch.simulate: only integrator='rk4' is compiled; use offboard.offline.simulator")
     if alphadot != "differentiated":
         raise ValueError("offboard.batch.simulate: only alphadot='differentiated' (bearing-only) is compiled")
     noise_kind, noise_tab, noise_key, noise_sigma = K.NOISE_NONE, np.zeros((1, 1, 1, 1)), np.uint64(0), 0.0

@@ -1,12 +1,12 @@
 """Bearing measurements: the type, the wire format, the camera model, the per-observer book and
 the sources that produce them (docs/bearings.md). ``SitlVirtualCamera`` (pymavlink) loads lazily."""
 
-from .attitude import AttitudeHistory
+from offboard.core.rotation import AttitudeHistory
 from .book import DROP_REASONS, BearingBook, BearingSnapshot, IngestReport
-from .camera_model import CameraFrame, CameraModel, CameraParams
-from .measurement import BearingMeasurement
+from offboard.core.camera_model import CameraFrame, CameraModel, CameraParams
+from offboard.core.measurement import BearingMeasurement
 from .sources import BearingSource, UdpBearingSource
-from .wire import WireError, WireFrame, decode, decode_frame, encode, encode_measurements
+from offboard.core.bearing_wire import WireError, WireFrame, decode, decode_frame, encode, encode_measurements
 
 __all__ = ["AttitudeHistory", "BearingBook", "BearingMeasurement", "BearingSnapshot", "BearingSource",
            "CameraFrame", "CameraModel", "CameraParams", "DROP_REASONS", "GeoReference", "IngestReport",
@@ -16,7 +16,7 @@ __all__ = ["AttitudeHistory", "BearingBook", "BearingMeasurement", "BearingSnaps
 
 def __getattr__(name: str):
     if name == "GeoReference":
-        from ..geodesy import GeoReference
+        from offboard.core.geodesy import GeoReference
 
         return GeoReference
     if name == "SitlVirtualCamera":

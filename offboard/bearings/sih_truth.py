@@ -11,20 +11,18 @@ on arrival (``time.time()``).
 
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MAVLINK20", "1")
 
-import asyncio  # noqa: E402
-import math  # noqa: E402
-import time  # noqa: E402
-from collections import Counter  # noqa: E402
-from typing import Callable, Sequence  # noqa: E402
+import asyncio
+import math
+import time
+from collections import Counter
+from typing import Callable, Sequence
 
-import numpy as np  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
-from ..geodesy import GeoReference  # noqa: E402
+from offboard.core.geodesy import GeoReference
 
 TRUTH_BASE = 19410  # SIH instance i sends its display link to 19410+i
 _HIL_STATE_QUATERNION = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION

@@ -24,30 +24,29 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("MAVLINK20", "1")
 
-import argparse  # noqa: E402
-import asyncio  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import signal  # noqa: E402
-import socket  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections import Counter  # noqa: E402
-from typing import AsyncIterator  # noqa: E402
+import argparse
+import asyncio
+import json
+import math
+import signal
+import socket
+import sys
+import time
+from collections import Counter
+from typing import AsyncIterator
 
-import numpy as np  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
-from ..formation import Formation  # noqa: E402
-from ..geodesy import GeoReference  # noqa: E402, F401  (re-exported)
-from ..ports import PortPlan  # noqa: E402
-from . import attitude as att  # noqa: E402
-from .camera_model import CameraFrame, CameraModel, CameraParams  # noqa: E402
-from .measurement import BearingMeasurement  # noqa: E402
-from .sih_truth import TRUTH_BASE, SihTruthReceiver, TruthBindError, extrapolate, parse_datagram  # noqa: E402
-from .sources import FrameQueue  # noqa: E402
+from ..formation import Formation
+from offboard.core.geodesy import GeoReference
+from offboard.core.ports import PortPlan
+from ..core import rotation as att
+from offboard.core.camera_model import CameraFrame, CameraModel, CameraParams
+from offboard.core.measurement import BearingMeasurement
+from .sih_truth import TRUTH_BASE, SihTruthReceiver, TruthBindError, extrapolate, parse_datagram
+from .sources import FrameQueue
 
 POSITION_SOURCES = ("truth", "estimate")
 NO_TRUTH_AFTER_S = 5.0  # warn when a vehicle's truth port stayed silent this long after start

@@ -1,4 +1,4 @@
-"""Array metrics over time series, the building blocks of the paper's Table 2 (offboard/sim/metrics.py
+"""Array metrics over time series, the building blocks of the paper's Table 2 (offboard/offline/metrics.py
 applies them to a simulation result) and of the daemon's and demo's summaries. Pure numpy.
 
 - ``rms(x, mask)``: root mean square over the time axis within a window;

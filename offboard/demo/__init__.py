@@ -17,17 +17,15 @@ the ``offboard demo`` subcommand module).
 
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported (by the simulator)
 
-from .report import (Trace, FollowerRow, agent_bearing_errors, convergence_time, edge_errors,  # noqa: E402
+from .report import (Trace, FollowerRow, agent_bearing_errors, convergence_time, edge_errors,
                      follower_table, incidence, report, table_text, write_figures, write_table_csv, write_trace_csv)
-from .setup import (DEFAULT_EDGE_BOUND, FORMATIONS, LAWS, PROFILE_REFERENCE, PROFILES, DemoError,  # noqa: E402
+from .setup import (DEFAULT_EDGE_BOUND, FORMATIONS, LAWS, PROFILE_REFERENCE, PROFILES, DemoError,
                     build_world, choose_port_offset, config_extra, default_lead, formation_targets,
                     leader_start_positions, reference_document, resolve_formation, spawn_positions,
                     swarm_configs, swarm_documents, write_swarm_configs)
-from .run import RunResult  # noqa: E402
-from .status import StatusPrinter  # noqa: E402
+from .run import RunResult
+from .status import StatusPrinter
 
 __all__ = ["report", "Trace", "FollowerRow", "agent_bearing_errors", "convergence_time", "edge_errors", "follower_table", "incidence", "table_text", "write_figures", "write_table_csv", "write_trace_csv", "DEFAULT_EDGE_BOUND", "FORMATIONS", "LAWS", "PROFILE_REFERENCE", "PROFILES", "DemoError", "build_world", "choose_port_offset", "config_extra", "default_lead", "formation_targets", "leader_start_positions", "reference_document", "resolve_formation", "spawn_positions", "swarm_configs", "swarm_documents", "write_swarm_configs", "RunResult", "StatusPrinter"]

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..formation import Formation, bearings
-from ..sim import metrics
+from ..core import metrics
 
 MAX_SIM_LAG_S = 0.5  # warn beyond this: half the bearing age the demo lets daemons accept
 
@@ -51,7 +51,7 @@ def agent_bearing_errors(formation: Formation, pos: np.ndarray) -> np.ndarray:
 
 def convergence_time(t: np.ndarray, err: np.ndarray, bound: float) -> np.ndarray:
     """Earliest t after which err stays below ``bound`` to the end; inf if it ends above.
-    (T,), (T, k) -> (k,). NaN counts as above. The paper's CT of offboard.sim.metrics."""
+    (T,), (T, k) -> (k,). NaN counts as above. The paper's CT of offboard.offline.metrics."""
     return metrics.convergence_time(t, err, np.ones(t.shape[0], bool), bound)
 
 

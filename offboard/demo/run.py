@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.configfile import ConfigError
+from ..configfile import ConfigError
 from ..formation import Formation
-from ..ports import PortPlan
+from offboard.core.ports import PortPlan
 from .processes import Swarm, children_cpu_seconds, proc_cpu_seconds, self_cpu_seconds
 from .report import Trace, agent_bearing_errors, report
 from .setup import (DEFAULT_EDGE_BOUND, LAUNCH_STAGGER_S, PROFILE_REFERENCE, DemoError,

@@ -14,12 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.configfile import ConfigError
+from ..configfile import ConfigError
 from ..core.layout import lift
 from ..config import DroneConfig, config_from_dict
 from ..formation import Formation
 from ..formation_file import load_formation
-from ..ports import PortPlan, busy_ports, find_free_offset
+from offboard.core.ports import PortPlan
+from offboard.ports import busy_ports, find_free_offset
 from ..reference import Reference
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -126,7 +127,7 @@ def build_world(formation: Formation, f_ned: Formation, args):
     from dataclasses import replace as dc_replace
 
     from sim_bridge.camera import CameraParams
-    from sim_bridge.world import WindParams, WorldConfig
+    from sim_bridge.world_config import WindParams, WorldConfig
 
     targets = formation_targets(f_ned)
     spawn = spawn_positions(f_ned, targets, args.seed)

@@ -15,13 +15,12 @@ import socket
 import time
 from collections.abc import AsyncIterator, Iterable
 
-os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from .. import signing as _signing  # noqa: E402
-from ..signing import SIGNING_EPOCH, signing_timestamp  # noqa: E402,F401
-from .url import Endpoint, parse_url  # noqa: E402
+from .. import signing as _signing
+from ..signing import SIGNING_EPOCH, signing_timestamp  # noqa: F401
+from .url import Endpoint, parse_url
 
 log = logging.getLogger(__name__)
 

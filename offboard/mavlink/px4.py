@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import os
 import struct
 import time
 from collections import deque
@@ -20,13 +19,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from .link import MavlinkLink, rx_time, send_heartbeats  # noqa: E402
-from .signing import describe as describe_signing, rejections  # noqa: E402
-from ..core.rotation import AttitudeHistory, from_euler  # noqa: E402
+from .link import MavlinkLink, rx_time, send_heartbeats
+from .signing import describe as describe_signing, rejections
+from ..core.rotation import AttitudeHistory, from_euler
 
 log = logging.getLogger(__name__)
 

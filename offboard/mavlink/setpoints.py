@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
 import time
 
-os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from ..core.setpoint import Setpoint, SetpointError, vec3  # noqa: E402,F401  (the one Setpoint type)
+from ..core.setpoint import Setpoint, SetpointError, vec3  # noqa: F401  (the one Setpoint type)
 
 log = logging.getLogger(__name__)
 

@@ -11,16 +11,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from ..signing import (REASONS, KeyFileError, TimestampStore, configure, load_key, rejections,  # noqa: E402,F401
+from ..signing import (REASONS, KeyFileError, TimestampStore, configure, load_key, rejections,  # noqa: F401
                        signing_timestamp, write_new_key)
 
 SAVE_EVERY_S = 5.0

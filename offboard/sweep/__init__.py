@@ -3,5 +3,5 @@ of view), disturbances and formations, on local processes or a Dask cluster; res
 
 spec.py (file -> SweepSpec -> runs), camera.py (the measurement model), task.py (a batch of runs ->
 metrics), run.py (local / Dask execution), report.py (Parquet, figures), cli.py. See docs/sweeps.md.
-The paper's random-formation sweep of `offboard reproduce` is a different module, offboard/sim/sweep.py.
+The paper's random-formation sweep of `offboard reproduce` is a different module, offboard/offline/sweep.py.
 """

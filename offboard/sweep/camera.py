@@ -38,7 +38,7 @@ class _Scaled:
 
 
 class SweepCamera:
-    """Drop-in for the ``edges`` argument of ``offboard.sim.simulator.simulate``.
+    """Drop-in for the ``edges`` argument of ``offboard.offline.simulator.simulate``.
 
     edges: the laws' EdgeSet; control_period: s; per-run arrays (B,): noise_deg, dropout,
     fov_half_angle_deg (180 = none), range_m (inf = none), frame_every (int >= 1), max_age_s;

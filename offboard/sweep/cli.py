@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..core.configfile import ConfigError
+from ..configfile import ConfigError
 
 
 def add_arguments(p) -> None:

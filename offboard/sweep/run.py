@@ -12,7 +12,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 import numpy as np
 import pyarrow as pa
 
-from ..sim.progress import Progress
+from ..offline.progress import Progress
 from .spec import PARAMETERS, RunPoint, SweepSpec, disturbance_label, expand
 from .task import METRICS, Task, gains_label, make_tasks, run_task
 

@@ -8,7 +8,7 @@ seed: 2026                        # every run's seed derives from it (and the ru
 mode: grid                        # grid: every combination | random: `samples` random points
 samples: 0                        # random mode: points drawn
 starts: 4                         # seeded random starts per point (the same starts at every point)
-engine: numpy                     # numpy (offboard/sim/simulator.py) | batch (offboard/batch, compiled)
+engine: numpy                     # numpy (offboard/offline/simulator.py) | batch (offboard/batch, compiled)
 batch_size: 32                    # runs per simulate() call (one task)
 formations: [cube, pentagon]      # names in configs/formations/ or paths relative to this file
 laws:                             # law -> gains; a gain may be a list (swept) or {low, high, log}
@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from ..core.configfile import ConfigError, LocatedYaml, build
-from ..core.configfile import spec as rule
+from ..configfile import ConfigError, LocatedYaml, build
+from ..configfile import spec as rule
 from ..core.plants import build_plant
 from ..formation import Formation
 

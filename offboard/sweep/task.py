@@ -100,7 +100,7 @@ def simulate_task(task: Task):
     from ..control import EdgeSet, make_controller
     from ..core.motion import LeaderVelocity
     from ..core.plants import build_plant
-    from ..sim.simulator import simulate
+    from ..offline.simulator import simulate
     from .camera import SweepCamera
 
     f = task.formation

@@ -5,8 +5,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from offboard.sim.scenario import load_scenario, scenario_paths
-from offboard.yamlfile import ConfigError
+from offboard.offline.scenario import load_scenario, scenario_paths
+from offboard.configfile import ConfigError
 
 FORMATIONS = scenario_paths()["case3_comparison"].parents[1] / "formations"
 

@@ -1,11 +1,11 @@
-"""Golden-file regression: small variants of the paper's scenarios (offboard/sim/reproduce.py
+"""Golden-file regression: small variants of the paper's scenarios (offboard/offline/reproduce.py
 GOLDEN: Case 3 cut to 3 s with the step disturbance at 1.5 s, both laws; Case 1 static cut to 2 s;
 Case 3 cut to 6 s with the step at 4.5 s, where the proposed law has converged (convergence times set))
 must reproduce tests/golden/*.json. Tolerances: relative 1e-6 on every number (plus 1e-9 absolute),
 one log sample (0.01 s) on convergence times; a null (never converged / non-finite) must stay null.
 
 Regenerate after an intended change of the simulator, plants or control laws with
-    python -m offboard.sim.reproduce --write-golden
+    python -m offboard.offline.reproduce --write-golden
 and say in the commit why the numbers moved.
 """
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from offboard.sim.reproduce import GOLDEN, golden_metrics
+from offboard.offline.reproduce import GOLDEN, golden_metrics
 
 GOLDEN_DIR = Path(__file__).parent / "golden"
 
@@ -48,8 +48,8 @@ def test_metrics_match_golden_file(name):
 
 
 def test_table2_renders_paper_numbers_and_verdicts():
-    from offboard.sim.reproduce import table2
-    from offboard.sim.scenario import load_scenario, scenario_paths
+    from offboard.offline.reproduce import table2
+    from offboard.offline.scenario import load_scenario, scenario_paths
 
     sc = load_scenario(scenario_paths()["case3_comparison"])
     golden = json.loads((GOLDEN_DIR / "case3_short.json").read_text())

@@ -2,7 +2,7 @@
 Figures 4-8 and the random sweep (sweep.json, sweep.png). See docs/reproduction.md.
 
     offboard reproduce [--case all|case1|case2|case3|sweep|NAME] [--out DIR] [--random N] [--seed S]
-    python -m offboard.sim.reproduce --write-golden      # regenerate tests/golden/*.json
+    python -m offboard.offline.reproduce --write-golden      # regenerate tests/golden/*.json
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import time
 from pathlib import Path
 
 from ..formation_file import load_formation
-from ..yamlfile import ConfigError
-from .metrics import squeeze_run, to_jsonable
-from .plants import build_plant
+from offboard.configfile import ConfigError
+from offboard.core.metrics import squeeze_run, to_jsonable
+from offboard.core.plants import build_plant
 from .progress import Progress
 from .scenario import Scenario, load_scenario, scenario_paths
 
@@ -33,7 +33,7 @@ FIGURE_TITLES = {4: "Figure 4: static formation (Case 1)", 5: "Figure 5: constan
                  8: "Figure 8: proposed law (top) vs bearing-only PD (bottom) (Case 3)"}
 LAW_SHORT = {"ndo_backstepping": "proposed", "bearing_pd": "PD"}
 
-# Golden regression runs: small, fast variants of the paper's scenarios (tests/test_sim_golden.py).
+# Golden regression runs: small, fast variants of the paper's scenarios (tests/test_offline_golden.py).
 GOLDEN = {
     "case3_short": dict(scenario="case3_comparison", duration=3.0, windows=((0.0, 1.5), (1.5, 3.0)),
                         disturbance={"kind": "step", "t0": 1.5, "value": [1, 1]}),
@@ -237,7 +237,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m offboard.sim.reproduce", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m offboard.offline.reproduce", description=__doc__.splitlines()[0])
     add_arguments(p)
     return run(p.parse_args(argv))
 

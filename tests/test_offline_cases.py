@@ -9,9 +9,9 @@ Bounds are stated per case: the total bearing error at the end of the shortened 
 import numpy as np
 import pytest
 
-from offboard.sim.plants import build_plant
-from offboard.sim.runs import run_scenario
-from offboard.sim.scenario import load_scenario, scenario_paths
+from offboard.core.plants import build_plant
+from offboard.offline.runs import run_scenario
+from offboard.offline.scenario import load_scenario, scenario_paths
 
 SHIFT = 4.0
 # scenario -> (duration s, bound on the final total bearing error, what moves to t = SHIFT).

@@ -14,9 +14,9 @@ depends on a start the text does not give.
 
 import numpy as np
 
-from offboard.sim.plants import build_plant
-from offboard.sim.runs import run_scenario, scenario_metrics
-from offboard.sim.scenario import load_scenario, scenario_paths
+from offboard.core.plants import build_plant
+from offboard.offline.runs import run_scenario, scenario_metrics
+from offboard.offline.scenario import load_scenario, scenario_paths
 
 T_DIST, END = 6.0, 12.0
 

@@ -21,8 +21,8 @@ import numpy as np
 from ..control import EdgeSet, make_controller
 from ..formation import Formation, FormationError, bearing_error, bearings, make_formation
 from .metrics import run_metrics
-from .motion import LeaderVelocity
-from .plants import DoubleIntegrator, step_disturbance
+from offboard.core.motion import LeaderVelocity
+from offboard.core.plants import DoubleIntegrator, step_disturbance
 from .simulator import SimResult, simulate
 
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..formation import Formation, FormationError
 from ..formation_file import load_formation
-from ..yamlfile import ConfigError, LocatedYaml
+from offboard.configfile import ConfigError, LocatedYaml
 from ..core.motion import LeaderVelocity
 from ..core.plants import Plant, build_plant
 
@@ -143,7 +143,7 @@ def load_scenario(path: str | Path) -> Scenario:
     y = LocatedYaml(path)
     data = y.data
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: must be a YAML mapping (see offboard/sim/scenario.py for the format)")
+        raise ConfigError(f"{path}: must be a YAML mapping (see offboard/offline/scenario.py for the format)")
     unknown = set(data) - TOP_KEYS
     if unknown:
         k = sorted(map(str, unknown))[0]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from offboard.sim.metrics import convergence_time, rms, window_mask
+from offboard.core.metrics import convergence_time, rms, window_mask
 
 T = np.round(np.arange(0, 20.0001, 0.01), 10)
 

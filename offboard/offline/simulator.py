@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..formation import Formation, bearing_error, bearings, project
-from .motion import LeaderVelocity
-from .plants import Plant
+from offboard.core.motion import LeaderVelocity
+from offboard.core.plants import Plant
 
 
 @dataclass

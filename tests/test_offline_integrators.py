@@ -4,8 +4,8 @@ integrating the same plant between the same zero-order-hold control samples."""
 import numpy as np
 import pytest
 
-from offboard.sim.runs import run_scenario
-from offboard.sim.scenario import load_scenario, scenario_paths
+from offboard.offline.runs import run_scenario
+from offboard.offline.scenario import load_scenario, scenario_paths
 
 
 @pytest.mark.parametrize("method", ["RK45", "LSODA"])
@@ -40,7 +40,7 @@ def test_rk4_with_held_input_is_exact_for_the_double_integrator():
 
 def test_exact_alphadot_is_the_time_derivative_of_alpha():
     from offboard.control import EdgeSet, make_controller
-    from offboard.sim.simulator import exact_alphadot
+    from offboard.offline.simulator import exact_alphadot
 
     sc = load_scenario(scenario_paths()["case1_static"])
     edges = EdgeSet.for_agents(sc.formation)

@@ -4,11 +4,11 @@ import numpy as np
 
 from offboard.control import EdgeSet, make_controller
 from offboard.formation_file import load_formation
-from offboard.sim.motion import LeaderVelocity
-from offboard.sim.plants import DoubleIntegrator
-from offboard.sim.scenario import scenario_paths
-from offboard.sim.simulator import simulate
-from offboard.sim.sweep import SweepConfig, component_result, random_formation, run_sweep, union
+from offboard.core.motion import LeaderVelocity
+from offboard.core.plants import DoubleIntegrator
+from offboard.offline.scenario import scenario_paths
+from offboard.offline.simulator import simulate
+from offboard.offline.sweep import SweepConfig, component_result, random_formation, run_sweep, union
 
 FORM = scenario_paths()["case3_comparison"].parents[1] / "formations"
 
@@ -42,7 +42,7 @@ def test_union_run_equals_the_standalone_run():
     e_p = EdgeSet.for_agents(pent)
     res_p = simulate(pent, DoubleIntegrator(), make_controller("bearing_pd", e_p, gains, (1,)), e_p, v0,
                      p_pent[None], **kw)
-    from offboard.sim.sweep import Component
+    from offboard.offline.sweep import Component
     comp = component_result(res_u, Component(pent, np.arange(other.n, other.n + pent.n), "pentagon"), 1)
     np.testing.assert_allclose(comp.p, res_p.p, atol=1e-12)
     np.testing.assert_allclose(comp.bearing_error, res_p.bearing_error, atol=1e-12)

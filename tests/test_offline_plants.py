@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from offboard.sim.plants import (DoubleIntegrator, PaperPlant, PaperF, build_plant, paper_f,
-                                 parameter_perturbation_f, sinusoid_disturbance, step_disturbance)
+from offboard.core.plants import DoubleIntegrator, PaperPlant, PaperF, build_plant, paper_f, parameter_perturbation_f, sinusoid_disturbance, step_disturbance
 
 
 @pytest.mark.parametrize("d", [2, 3])

@@ -1,4 +1,4 @@
-"""The paper's scenario files (configs/scenarios/, offboard/sim/scenario.py) as simulator worlds, and
+"""The paper's scenario files (configs/scenarios/, offboard/offline/scenario.py) as simulator worlds, and
 ``offboard sim``: the MAVLink simulator (sim_bridge) reading world files or these scenario files.
 
 A scenario flies airborne at its start positions (ENU formations converted to NED; a 2D scenario
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.core.configfile import LocatedYaml
+from offboard.configfile import LocatedYaml
 from offboard.core.rotation import enu_to_ned
 from offboard.formation import Formation
 from sim_bridge.world_config import WorldConfig, _tuple3
@@ -33,7 +33,7 @@ def _plant_spec_ned(spec, frame: str):
 
 
 def world_from_scenario(scenario, *, min_altitude_m: float = 2.0, **overrides) -> WorldConfig:
-    """Airborne at an offline scenario's start positions (offboard.sim.scenario.Scenario),
+    """Airborne at an offline scenario's start positions (offboard.offline.scenario.Scenario),
     converted to NED when the scenario's formation is ENU (a 2D scenario flies in a horizontal
     plane). The positions are kept as they are; only if the lowest vehicle would fly below
     ``min_altitude_m`` is the whole set lifted (by the shortfall, the geometry is kept). A batched
@@ -68,7 +68,7 @@ def load_world(path: str | Path, formation: Formation) -> WorldConfig:
     ``formation``; errors are ConfigError naming ``file:line: field``."""
     if not is_paper_scenario(path):
         return load_world_file(path, formation)
-    from offboard.sim.scenario import load_scenario
+    from offboard.offline.scenario import load_scenario
     scenario = load_scenario(path)
     if tuple(scenario.formation.ids) != tuple(formation.ids):
         raise LocatedYaml(path).error(

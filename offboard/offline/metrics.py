@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 
-# moved to offboard.core.metrics (issue 10); shim removed in the final pass
-from offboard.core.metrics import *  # noqa: F401,F403
-from offboard.core.metrics import THRESHOLD, convergence_time, rms, squeeze_run, to_jsonable, window_mask  # noqa: F401
+from offboard.core.metrics import THRESHOLD, convergence_time, rms, window_mask
+
+
 
 from .simulator import SimResult
 
