@@ -220,7 +220,7 @@ def tilt_error_acceleration(tr: Trace) -> np.ndarray:
 
 
 class RecordedDisturbance:
-    """A plant (offboard.offline.plants interface) adding each trace's tilt_error_acceleration to the
+    """A plant (offboard.core.plants interface) adding each trace's tilt_error_acceleration to the
     thrust: the acceleration error PX4's attitude estimate causes, replayed."""
 
     def __init__(self, traces: list[Trace], t_start: float, dt: float, steps: int):
