@@ -146,7 +146,7 @@ def leader_start_positions(f_ned: Formation, world, targets: np.ndarray) -> dict
 
 
 def default_lead(n: int) -> float:
-    """Seconds from launching the daemons to the formation start: Python start-up (about 1.5 CPU-s
+    """Seconds from launching the daemons to the formation start: Python start-up (about 0.5 CPU-s since the closed-form Butterworth; was 1.5
     per daemon, shared by the cores), handshake and proof of life (~2 s), spool-up (3 s), climb
     to START_ALTITUDE_M at 1 m/s, leaders' transfer to their start point, and a margin."""
     return 16.0 + (1.0 + LAUNCH_STAGGER_S) * n
