@@ -5,6 +5,8 @@ sender -> flight record."""
 from __future__ import annotations
 
 import asyncio
+import json
+import os
 import time
 from dataclasses import dataclass, replace
 
@@ -15,6 +17,57 @@ from ..reference import LeaderTracker
 from ..safety import Mode
 from . import policy
 from .record import EXIT_LEFT_OFFBOARD
+
+
+PERF_ENV = "OFFBOARD_PERF_OUT"  # set to a path: the daemon writes its Perf figures there on exit
+
+
+class Perf:
+    """Bearing-in -> setpoint-out latency in a preallocated ring, and CPU over FLYING; only when
+    ``OFFBOARD_PERF_OUT`` is set (otherwise ``Daemon.perf`` is None and nothing is measured)."""
+
+    def __init__(self, path: str, size: int = 1 << 14):
+        self.path = path
+        self.ring = np.zeros(size)
+        self.n = 0
+        self.pending: list[float] = []  # arrival times (time.time()) of frames no setpoint has acted on yet
+        self.cpu0 = self.wall0 = None  # at the first FLYING tick
+        self.cpu1 = self.wall1 = None  # at the last tick
+        self.ticks = 0  # FLYING ticks
+
+    def frame_in(self, t: float) -> None:
+        if len(self.pending) < 64:
+            self.pending.append(t)
+
+    def setpoint_out(self, t: float, flying: bool) -> None:
+        if flying:
+            self.ticks += 1
+            for t_in in self.pending:
+                self.ring[self.n % self.ring.size] = t - t_in
+                self.n += 1
+            c = os.times()
+            if self.cpu0 is None:
+                self.cpu0, self.wall0 = c.user + c.system, t
+            self.cpu1, self.wall1 = c.user + c.system, t
+        self.pending.clear()
+
+    def report(self, link=None) -> dict:
+        lat = self.ring[: min(self.n, self.ring.size)] * 1e3
+        pct = {f"p{q}": float(np.percentile(lat, q)) for q in (50, 90, 99)} if lat.size else {}
+        wall = (self.wall1 - self.wall0) if self.wall0 is not None else 0.0
+        out = {"latency_ms": {**pct, "max": float(lat.max()) if lat.size else None, "n": int(lat.size),
+                              "histogram": np.histogram(lat, bins=[0, 0.25, 0.5, 1, 2, 5, 10, 15, 20, 25, 40, 1e9])[0]
+                              .tolist() if lat.size else []},
+               "flying_wall_s": wall, "flying_cpu_s": (self.cpu1 - self.cpu0) if wall else 0.0, "ticks": self.ticks - 1}
+        if link is not None:
+            age = getattr(link, "opened", None)
+            out.update(rx_by_id=getattr(link, "rx_by_id", {}), skipped_by_id=getattr(link, "skipped_by_id", {}),
+                       link_age_s=None if age is None else time.monotonic() - age, stats=link.stats)
+        return out
+
+    def write(self, link=None) -> None:
+        with open(self.path, "w") as f:
+            json.dump(self.report(link), f)
 
 
 @dataclass
@@ -189,4 +242,6 @@ def tick(d, mono: float, now: float, tm: float | None) -> None:
         d.sender.send(safe, time.monotonic())
     except SetpointError as exc:  # cannot happen after the envelope; logged, never sent
         d.log.error("vehicle %s: setpoint refused: %s", d.id, exc)
+    if d.perf is not None:
+        d.perf.setpoint_out(time.time(), mode == Mode.FLYING)
     d.row(now, tm, snap, safe, (v0, alpha, ehat))

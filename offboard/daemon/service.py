@@ -32,7 +32,7 @@ from ..control import EdgeSet, make_controller
 from ..core.setpoint import Setpoint, SetpointError
 from ..safety import Envelope, Mode, Supervisor
 from . import policy, record
-from .flight import LoopState, fly
+from .flight import PERF_ENV, LoopState, Perf, fly
 from .record import EXIT_ERROR, EXIT_HANDSHAKE, FlightRecord, Outcome
 from .stop import stop_action
 
@@ -106,6 +106,7 @@ class Daemon:
         self.hold_point: np.ndarray | None = None
         self.loop_state = LoopState()
         self.reported: set = set()  # kinds of problems already logged once
+        self.perf = Perf(os.environ[PERF_ENV]) if os.environ.get(PERF_ENV) else None
 
     # ------------------------------------------------------------------ helpers
 
@@ -145,7 +146,10 @@ class Daemon:
 
     async def _bearing_task(self, source) -> None:
         async for frame in source:
-            rep = self.book.ingest(frame, time.time(), self.vehicle.attitude)
+            t_in = time.time()
+            if self.perf is not None:
+                self.perf.frame_in(t_in)
+            rep = self.book.ingest(frame, t_in, self.vehicle.attitude)
             if rep.first_problem:
                 key = next(iter(rep.dropped))
                 if key not in self.reported:  # each kind of drop logged once (counted in the book)
@@ -347,6 +351,8 @@ class Daemon:
                         await self.vehicle.aclose()
                 finally:
                     self.record.close()
+                    if self.perf is not None:
+                        self.perf.write(getattr(self.vehicle, "link", None))
         return self.summary()
 
     def summary(self) -> dict:

@@ -139,6 +139,11 @@ class MavlinkLink:
         self._subs: list[tuple[asyncio.Queue, frozenset[str] | None]] = []
         self._listeners: list = []
         self._closed = False
+        self.opened = time.monotonic()
+        self.rx_by_id: dict[int, int] = {}  # every frame seen, by message id (peeked, parsed or not)
+        self.skipped_by_id: dict[int, int] = {}  # frames not decoded (decode_only), by message id
+        self._decode: frozenset[int] | None = None  # None: decode every message
+        self._skip_listeners: list = []
         self._stats = dict(rx=0, tx=0, rx_bytes=0, tx_bytes=0, datagrams=0, bad_crc=0, parse_errors=0,
                            bad_signature=0, unknown=0, dropped=0, tx_unrouted=0, tx_errors=0, rx_errors=0, listener_errors=0)
 
@@ -253,6 +258,16 @@ class MavlinkLink:
         waiters: no task, no queue, nothing dropped). ``fn`` must be quick and must not raise."""
         self._listeners.append(fn)
 
+    def decode_only(self, msg_ids: Iterable[int] | None) -> None:
+        """Parse (CRC, signature, fields) only these message ids from now on; other frames are
+        counted by id in ``skipped_by_id`` and never reach listeners or queues. None: parse all."""
+        self._decode = None if msg_ids is None else frozenset(int(m) for m in msg_ids)
+
+    def add_skip_listener(self, fn) -> None:
+        """Call ``fn(sysid, now)`` for a skipped frame whose sender address is where that sysid's
+        last *parsed* (verified) frame came from: link health counts what it did not decode."""
+        self._skip_listeners.append(fn)
+
     def remove_listener(self, fn) -> None:
         self._listeners = [f for f in self._listeners if f is not fn]
 
@@ -270,12 +285,48 @@ class MavlinkLink:
 
     def _on_datagram(self, data: bytes, addr) -> None:
         self._stats["datagrams"] += 1
+        data = self._peek(data, addr)
+        if not data:
+            return
         if self._dispatch(self._parse(data), addr) and self.endpoint.scheme == "udpin":
             self.remote = addr
         # A datagram carries whole frames: a truncated tail must not poison the next one.
         if self.mav.buf_len():
             self._stats["parse_errors"] += 1
             self._reset_parser()
+
+    def _peek(self, data: bytes, addr) -> bytes:
+        """Walk the frames of one datagram by their headers alone: count them by message id and,
+        with ``decode_only``, drop the unused ones before pymavlink parses (or verifies) anything.
+        Bytes that do not look like a frame are handed on whole (the parser counts them)."""
+        i, n, keep, kept, skipped = 0, len(data), self._decode, [], False
+        rx_by_id, now = self.rx_by_id, None
+        while i + 8 <= n:
+            magic = data[i]
+            if magic == 0xFD and i + 12 <= n:
+                size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+                msg_id, sysid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16, data[i + 5]
+            elif magic == 0xFE:
+                size, msg_id, sysid = 8 + data[i + 1], data[i + 5], data[i + 3]
+            else:
+                break
+            if i + size > n:
+                break
+            rx_by_id[msg_id] = rx_by_id.get(msg_id, 0) + 1
+            if keep is None or msg_id in keep:
+                kept.append(data[i:i + size])
+            else:
+                skipped = True
+                self.skipped_by_id[msg_id] = self.skipped_by_id.get(msg_id, 0) + 1
+                if self._skip_listeners and self.peers.get(sysid) == addr:
+                    now = now or time.time()
+                    for fn in self._skip_listeners:
+                        fn(sysid, now)
+            i += size
+        if not skipped:
+            return data
+        self._stats["rx_bytes"] += n - sum(map(len, kept)) - (n - i)
+        return b"".join(kept) + data[i:]
 
     def _on_stream(self, data: bytes) -> None:
         self._dispatch(self._parse(data))
