@@ -269,6 +269,8 @@ class Daemon:
         try:
             if not await self._connect():
                 return
+            if hasattr(self.vehicle, "request_streams"):  # only the streams it reads; a NAK is fine
+                await self._wait(lambda: self.vehicle.request_streams(timeout=0.3, retries=1))
             first = True
             while not self.stop.is_set():
                 # 0.8 s < COM_OF_LOSS_T (1 s): a loop blocked this long stops the stream for good
@@ -332,6 +334,8 @@ class Daemon:
         try:
             self.vehicle = await open_vehicle(self.cfg.vehicle, self.log, self.cfg.signing)
             self.policy = replace(self.policy, position_setpoints=self.vehicle.supports_position_setpoints)
+            if hasattr(self.vehicle, "decode_only_used"):  # pymavlink: parse only what the daemon reads
+                self.vehicle.decode_only_used()
             await source.start()
             try:
                 async with asyncio.TaskGroup() as tg:

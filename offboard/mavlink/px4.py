@@ -198,6 +198,18 @@ class ParamError(RuntimeError):
     pass
 
 
+# What the daemon reads from the autopilot (VehicleState.update, the ACK and PARAM waiters): the
+# link decodes only these (``MavlinkVehicle.decode_only_used``), the rest is counted and skipped.
+USED_MESSAGES = (mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_PARAM_VALUE,
+                 mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                 mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_COMMAND_ACK,
+                 mavlink2.MAVLINK_MSG_ID_HOME_POSITION, mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+                 mavlink2.MAVLINK_MSG_ID_STATUSTEXT)
+# Streams asked for on this link (Hz; <= 0 off). ATTITUDE goes off only once ATTITUDE_QUATERNION
+# is accepted (the attitude history needs one of them).
+STREAM_RATES = {mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 30.0, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+                mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 0.0, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.0}
+
 _AUTOPILOT_TYPES_IGNORED = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
 
 
@@ -322,6 +334,40 @@ class MavlinkVehicle:
         return int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
 
     # ----- receive side -----
+    def decode_only_used(self) -> None:
+        """Let the link parse only USED_MESSAGES; skipped frames from the autopilot's address
+        still count as "heard from" (``state.link_age``)."""
+        self.link.decode_only(USED_MESSAGES)
+        self.link.add_skip_listener(self._on_skipped)
+
+    def _on_skipped(self, sysid: int, now: float) -> None:
+        if sysid == self.target_system and not self.state.rx_time >= now:
+            self.state.rx_time = now
+
+    async def request_streams(self, rates: dict[int, float] | None = None, timeout: float = 0.5,
+                              retries: int = 1) -> dict[int, str]:
+        """Ask for only the streams the daemon needs (STREAM_RATES) with SET_MESSAGE_INTERVAL;
+        a NAK or no answer is logged and flying carries on. Returns {msg_id: result name}."""
+        rates = STREAM_RATES if rates is None else rates
+        got: dict[int, str] = {}
+        for msg_id, hz in rates.items():
+            try:
+                got[msg_id] = result_name(await self.request_message_interval(msg_id, hz, timeout=timeout, retries=retries))
+            except CommandTimeout:
+                got[msg_id] = "NO_ACK"
+        q = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+        if got.get(q) == "ACCEPTED":
+            a = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+            try:
+                got[a] = result_name(await self.request_message_interval(a, 0.0, timeout=timeout, retries=retries))
+            except CommandTimeout:
+                got[a] = "NO_ACK"
+        refused = {mavlink2.mavlink_map[m].msgname if m in mavlink2.mavlink_map else m: r
+                   for m, r in got.items() if r != "ACCEPTED"}
+        if refused:
+            log.info("sysid %d: stream requests not taken (flying on the defaults): %s", self.target_system, refused)
+        return got
+
     def _on_message(self, msg) -> None:
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
         name = msg.get_type()
@@ -469,10 +515,11 @@ class MavlinkVehicle:
             return False
         return await self.wait_until(lambda s: s.mode == "LAND" or not s.armed, confirm_timeout)
 
-    async def request_message_interval(self, msg_id: int, hz: float) -> int:
+    async def request_message_interval(self, msg_id: int, hz: float, timeout: float = 1.0, retries: int = 3) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL; hz <= 0 stops the stream. Returns the ACK result."""
         interval = -1.0 if hz <= 0 else 1e6 / hz
-        return await self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
+        return await self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, timeout=timeout,
+                                       retries=retries)
 
     # ----- parameters -----
     @staticmethod
