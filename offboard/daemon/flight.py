@@ -135,7 +135,9 @@ async def _loop(d, watch: asyncio.Task) -> str:
             ls.overruns += skipped
             target = t0 + k * d.period
             delay = target - loop.time()
-        if delay > 0:
+        if d.cfg.control.trigger == "frame":
+            await _frame_or_deadline(d, loop, target - d.period, target)
+        elif delay > 0:
             await asyncio.sleep(delay)
         if d.stop.is_set():
             return "stop"
@@ -165,6 +167,23 @@ async def _loop(d, watch: asyncio.Task) -> str:
         t_tick = time.perf_counter()
         tick(d, loop.time(), now, tm)
         ls.max_tick_s = max(ls.max_tick_s, time.perf_counter() - t_tick)
+
+
+async def _frame_or_deadline(d, loop, earliest: float, deadline: float) -> None:
+    """control.trigger frame: return at once when a fresh bearing frame came in this slot
+    [earliest, deadline) (never before ``earliest``: one tick per slot at most), else at ``deadline``."""
+    if (wait := earliest - loop.time()) > 0:
+        await asyncio.sleep(wait)
+    if not d.fresh_frame and (wait := deadline - loop.time()) > 0:
+        fut = loop.create_future()
+        d.frame_waiter = fut
+        timer = loop.call_at(deadline, lambda: fut.done() or fut.set_result(False))
+        try:
+            await fut
+        finally:
+            timer.cancel()
+            d.frame_waiter = None
+    d.fresh_frame = False
 
 
 def _enter_flying_state(d) -> None:

@@ -106,6 +106,8 @@ class Daemon:
         self.hold_point: np.ndarray | None = None
         self.loop_state = LoopState()
         self.reported: set = set()  # kinds of problems already logged once
+        self.fresh_frame = False  # control.trigger frame: a frame came in since the last tick
+        self.frame_waiter: asyncio.Future | None = None  # the flight loop waiting for one
         self.perf = Perf(os.environ[PERF_ENV]) if os.environ.get(PERF_ENV) else None
 
     # ------------------------------------------------------------------ helpers
@@ -150,6 +152,10 @@ class Daemon:
             if self.perf is not None:
                 self.perf.frame_in(t_in)
             rep = self.book.ingest(frame, t_in, self.vehicle.attitude)
+            if rep.accepted:
+                self.fresh_frame = True
+                if self.frame_waiter is not None and not self.frame_waiter.done():
+                    self.frame_waiter.set_result(True)
             if rep.first_problem:
                 key = next(iter(rep.dropped))
                 if key not in self.reported:  # each kind of drop logged once (counted in the book)
