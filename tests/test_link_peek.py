@@ -88,6 +88,12 @@ async def test_skipped_frames_count_as_health_only_from_a_verified_peer(port_pla
         good.sendto(frames(mav, "sys"), dest)
         await settle(link, 3)
         assert v.state.rx_time > t_hb and v.state.heartbeats == 1
+        v.close()  # stops tracking: neither listener is called any more
+        t_closed = v.state.rx_time
+        await asyncio.sleep(0.02)
+        good.sendto(frames(mav, "sys", "hb"), dest)
+        await settle(link, 5)
+        assert v.state.rx_time == t_closed and v.state.heartbeats == 1
     finally:
         good.close()
         stranger.close()

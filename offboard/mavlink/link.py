@@ -269,7 +269,9 @@ class MavlinkLink:
         self._skip_listeners.append(fn)
 
     def remove_listener(self, fn) -> None:
-        self._listeners = [f for f in self._listeners if f is not fn]
+        # ==, not is: each ``obj.method`` is a new bound-method object (they compare equal)
+        self._listeners = [f for f in self._listeners if f != fn]
+        self._skip_listeners = [f for f in self._skip_listeners if f != fn]
 
     def unsubscribe(self, q: asyncio.Queue) -> None:
         self._subs = [(s, f) for s, f in self._subs if s is not q]

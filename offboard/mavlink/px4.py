@@ -270,6 +270,7 @@ class MavlinkVehicle:
     def close(self) -> None:
         """Stop tracking this vehicle (a link given to the constructor stays open)."""
         self.link.remove_listener(self._on_message)
+        self.link.remove_listener(self._on_skipped)
 
     async def aclose(self) -> None:
         self.close()
