@@ -207,11 +207,16 @@ async def test_failure_paths_bearing_loss_and_link_loss(port_plan, tmp_path):
             ok = await sim.wait_for(lambda: ds[2].sup.mode == Mode.HOLD_BEARINGS and ds[3].sup.mode == Mode.HOLD_BEARINGS, 6.0)
             assert ok, [d.sup.mode for d in ds]
             await asyncio.sleep(1.5)  # let the hold settle, then it must stay put
-            p0 = sim.fleet.pos[2:4].copy()
+            # the hold is on the vehicle's estimate (as on PX4, whose estimate drifts ~0.3 m/s east in
+            # flight: the truth may wander with it, tests/test_px4_fidelity.py); checked where it is held
+            p0 = np.array([ds[k].position()[0] for k in (2, 3)])
+            t0 = sim.fleet.pos[2:4].copy()
             await asyncio.sleep(2.5)
-            moved = np.linalg.norm(sim.fleet.pos[2:4] - p0, axis=1)
+            moved = np.linalg.norm(np.array([ds[k].position()[0] for k in (2, 3)]) - p0, axis=1)
+            wander = np.linalg.norm(sim.fleet.pos[2:4] - t0, axis=1)
             assert sim.mode(2) == "OFFBOARD" and sim.mode(3) == "OFFBOARD"
             assert np.all(moved < 0.6), moved
+            assert np.all(wander < 1.5), wander
             holds = [t for t in ds[2].sup.transitions if t.new == Mode.HOLD_BEARINGS]
             assert len(holds) == 1 and "bearing loss" in holds[0].reason
             sim.parts.camera = camera

@@ -28,8 +28,9 @@ async def rig(request, tmp_path, port_plan):
     """A 3-vehicle simulator at 3x speed (or request.param), no camera, and a pymavlink client on
     vehicle 0's offboard link."""
     f = trio(tmp_path)
-    speed = getattr(request, "param", 3.0)
-    async with SimBridge(f, None, port_plan, speed=speed, camera=False) as sim:
+    param = getattr(request, "param", 3.0)
+    speed, estimate_error = param if isinstance(param, tuple) else (param, True)
+    async with SimBridge(f, None, port_plan, speed=speed, camera=False, estimate_error=estimate_error) as sim:
         c = Client(port_plan.client_offboard(0))
         await c.connect()
         yield sim, c
@@ -251,7 +252,9 @@ async def test_message_interval_request_message_and_unknown_command(rig):
     assert await c.command(176, 1, 2, 0) == 1  # ALTCTL: not a mode this simulator flies
 
 
-@pytest.mark.parametrize("rig", [6.0], indirect=True)
+# the commander's climb and return checked on the truth: no estimate error (the vehicle flies its
+# estimate, off by PX4's EKF origin error of ~0.4 m vertical: tests/test_px4_fidelity.py)
+@pytest.mark.parametrize("rig", [(6.0, False)], indirect=True)
 async def test_takeoff_command_then_hold(rig):
     sim, c = rig
     assert await c.command(22, 0, 0, 0, 0, math.nan, math.nan, math.nan) == 0
@@ -261,7 +264,9 @@ async def test_takeoff_command_then_hold(rig):
     assert -sim.fleet.pos[0, 2] == pytest.approx(2.5, abs=0.3)  # MIS_TAKEOFF_ALT
 
 
-@pytest.mark.parametrize("rig", [6.0], indirect=True)
+# the commander's climb and return checked on the truth: no estimate error (the vehicle flies its
+# estimate, off by PX4's EKF origin error of ~0.4 m vertical: tests/test_px4_fidelity.py)
+@pytest.mark.parametrize("rig", [(6.0, False)], indirect=True)
 async def test_rtl_climbs_returns_and_lands(rig):
     sim, c = rig
     await c.param_set("RTL_RETURN_ALT", 4.0, 9)
