@@ -135,8 +135,10 @@ async def test_request_streams_against_the_simulator(port_plan):
         try:
             await v.wait_heartbeat(3.0)
             got = await v.request_streams()
-            assert set(got) == set(STREAM_RATES) | {mavlink2.MAVLINK_MSG_ID_ATTITUDE}
-            assert all(r == "ACCEPTED" for r in got.values()), got
+            assert set(got) == set(STREAM_RATES) and all(r == "ACCEPTED" for r in got.values()), got
+            # asking for the quaternion at a rate turns ATTITUDE off once it is accepted
+            got = await v.request_streams({mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 30.0})
+            assert got == {31: "ACCEPTED", 30: "ACCEPTED"}
             # HEARTBEAT's rate is refused (as PX4 does): a NAK is reported, never raised
             refused = await v.request_streams({mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 2.0})
             assert refused == {mavlink2.MAVLINK_MSG_ID_HEARTBEAT: "FAILED"}

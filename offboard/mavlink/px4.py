@@ -205,10 +205,11 @@ USED_MESSAGES = (mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_PARA
                  mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_COMMAND_ACK,
                  mavlink2.MAVLINK_MSG_ID_HOME_POSITION, mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
                  mavlink2.MAVLINK_MSG_ID_STATUSTEXT)
-# Streams asked for on this link (Hz; <= 0 off). ATTITUDE goes off only once ATTITUDE_QUATERNION
-# is accepted (the attitude history needs one of them).
-STREAM_RATES = {mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 30.0, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
-                mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 0.0, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.0}
+# Streams the daemon turns off on its link (Hz; <= 0 off): the ones it never reads. The streams it
+# reads keep the autopilot's rates (re-requesting ATTITUDE_QUATERNION and LOCAL_POSITION_NED at 30 Hz
+# and ATTITUDE off went with worse cube convergence in 2 of 2 flight tests: not understood yet).
+# ATTITUDE goes off only when ATTITUDE_QUATERNION is requested and accepted.
+STREAM_RATES = {mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 0.0, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.0}
 
 _AUTOPILOT_TYPES_IGNORED = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
 
@@ -356,8 +357,7 @@ class MavlinkVehicle:
                 got[msg_id] = result_name(await self.request_message_interval(msg_id, hz, timeout=timeout, retries=retries))
             except CommandTimeout:
                 got[msg_id] = "NO_ACK"
-        q = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
-        if got.get(q) == "ACCEPTED":
+        if got.get(mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION) == "ACCEPTED":
             a = mavlink2.MAVLINK_MSG_ID_ATTITUDE
             try:
                 got[a] = result_name(await self.request_message_interval(a, 0.0, timeout=timeout, retries=retries))
