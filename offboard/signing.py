@@ -37,26 +37,32 @@ def signing_timestamp(now: float | None = None) -> int:
     return int(((time.time() if now is None else now) - SIGNING_EPOCH) * UNITS_PER_S)
 
 
-def load_key(path: str | Path) -> bytes:
-    """The 32-byte key in ``path``: 64 hex digits (one line) or 32 raw bytes. Refuses a file not
-    owned by this user or whose mode lets group/other access it, naming the file and its mode."""
+def read_private_file(path: str | Path, what: str) -> bytes:
+    """The bytes of a secret file (``what`` names it in errors: "MAVLink signing key file"). Refuses
+    a file that is missing, not regular, not owned by this user or whose mode lets group/other
+    access it, naming the file and its mode."""
     p = Path(path)
     try:
         st = p.stat()
     except OSError as exc:
-        raise KeyFileError(f"MAVLink signing key file {p}: {exc.strerror}") from None
+        raise KeyFileError(f"{what} {p}: {exc.strerror}") from None
     if not stat.S_ISREG(st.st_mode):
-        raise KeyFileError(f"MAVLink signing key file {p}: not a regular file")
+        raise KeyFileError(f"{what} {p}: not a regular file")
     if hasattr(os, "getuid") and st.st_uid != os.getuid():
-        raise KeyFileError(f"MAVLink signing key file {p}: owned by uid {st.st_uid}, not by this user "
-                           f"(uid {os.getuid()})")
+        raise KeyFileError(f"{what} {p}: owned by uid {st.st_uid}, not by this user (uid {os.getuid()})")
     if st.st_mode & 0o077:
-        raise KeyFileError(f"MAVLink signing key file {p}: mode {stat.S_IMODE(st.st_mode):04o} lets group/other "
+        raise KeyFileError(f"{what} {p}: mode {stat.S_IMODE(st.st_mode):04o} lets group/other "
                            f"access it; run chmod 600 {p}")
     try:
-        data = p.read_bytes()
+        return p.read_bytes()
     except OSError as exc:
-        raise KeyFileError(f"MAVLink signing key file {p}: {exc.strerror}") from None
+        raise KeyFileError(f"{what} {p}: {exc.strerror}") from None
+
+
+def load_key(path: str | Path) -> bytes:
+    """The 32-byte key in ``path``: 64 hex digits (one line) or 32 raw bytes (read_private_file's checks)."""
+    p = Path(path)
+    data = read_private_file(p, "MAVLink signing key file")
     if len(data) == KEY_BYTES:
         return data
     try:

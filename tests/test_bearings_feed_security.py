@@ -77,7 +77,7 @@ def test_key_file_must_be_owner_only(tmp_path):
     assert load_key(key_file(tmp_path, 0o400, name="ro.key")) == KEY
     for mode in (0o640, 0o604, 0o660, 0o644):
         p = key_file(tmp_path, mode, name=f"k{mode:o}.key")
-        with pytest.raises(KeyFileError, match=re.escape(str(p)) + f".*permissions {mode:04o}.*chmod 600"):
+        with pytest.raises(KeyFileError, match=re.escape(str(p)) + f".*mode {mode:04o}.*chmod 600"):
             load_key(p)
     with pytest.raises(KeyFileError, match="missing.key"):
         load_key(tmp_path / "missing.key")

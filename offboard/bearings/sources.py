@@ -24,7 +24,6 @@ import ipaddress
 import math
 import os
 import socket
-import stat
 import sys
 import time
 from collections import Counter, OrderedDict
@@ -34,6 +33,7 @@ from typing import AsyncIterator, Protocol, runtime_checkable
 
 from ..core.bearing_wire import MAX_DATAGRAM, WireError, decode_frame
 from ..core.measurement import BearingMeasurement
+from ..signing import KeyFileError, read_private_file
 
 _CLOSED = object()
 AUTH_MAGIC = b"BHS1"  # authenticated datagram: AUTH_MAGIC + HMAC-SHA256(key, payload) (32 bytes) + payload
@@ -54,10 +54,6 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith
 
 # Rejections made here, before the decoder (counted in ``rejected_frames`` with the decoder's).
 SOURCE_REASONS = ("not_allowed", "rate_limited", "unauthenticated", "bad_signature", "replayed")
-
-
-class KeyFileError(ValueError):
-    """A bearing key file that is missing, unreadable, too open or not a hex key; names the file."""
 
 
 @dataclass(frozen=True)
@@ -134,22 +130,13 @@ class BearingFeedSecurity:
 
 
 def load_key(path) -> bytes:
-    """The HMAC key in ``path`` (hex text, at least 32 hex digits). Refuses a file that group or
-    other can read or write, naming the file."""
+    """The HMAC key in ``path`` (hex text, at least 32 hex digits; the secret-file checks of
+    offboard.signing.read_private_file: owner only, named in the error)."""
     p = Path(path)
+    data = read_private_file(p, "bearing key file")
     try:
-        st = p.stat()
-    except OSError as exc:
-        raise KeyFileError(f"bearing key file {p}: {exc.strerror}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise KeyFileError(f"bearing key file {p}: not a regular file")
-    if st.st_mode & 0o077:
-        raise KeyFileError(f"bearing key file {p}: permissions {stat.S_IMODE(st.st_mode):04o} let group/other "
-                           f"access it; run chmod 600 {p}")
-    try:
-        text = p.read_text("ascii").strip()
-        key = bytes.fromhex(text)
-    except (OSError, UnicodeDecodeError, ValueError):
+        key = bytes.fromhex(data.decode("ascii").strip())
+    except (UnicodeDecodeError, ValueError):
         raise KeyFileError(f"bearing key file {p}: must hold the key as hex digits on one line "
                            f"(python3 -c 'import secrets; print(secrets.token_hex(32))')") from None
     if len(key) < 16:
