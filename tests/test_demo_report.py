@@ -7,6 +7,7 @@ import socket
 import numpy as np
 import pytest
 
+from offboard.demo.setup import LOWEST_ALTITUDE_M
 from offboard.demo import (DemoError, Trace, agent_bearing_errors, choose_port_offset, convergence_time,
                            follower_table, formation_targets, resolve_formation, spawn_positions, table_text,
                            write_figures, write_table_csv)
@@ -94,7 +95,7 @@ def test_spawn_keeps_followers_off_target_and_apart():
     xy = sp[:, :2]
     gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 99
     assert gaps.min() >= 2.0 - 1e-9
-    assert target[:, 2].max() == pytest.approx(-3.0)  # lowest vehicle 3 m up
+    assert target[:, 2].max() == pytest.approx(-LOWEST_ALTITUDE_M)  # lowest vehicle LOWEST_ALTITUDE_M up
 
 
 def test_port_check_names_the_busy_port_and_unknown_formation():
