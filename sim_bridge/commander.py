@@ -1,5 +1,6 @@
 """PX4 commander behaviour of one simulated vehicle: modes, arming, failsafes, commands, and the
-SET_POSITION_TARGET_LOCAL_NED type_mask rules. No I/O: the server feeds it messages and sim time.
+SET_POSITION_TARGET_LOCAL_NED type_mask rules (the bits: ``offboard.core.setpoint``). No I/O: the
+server feeds it messages and sim time.
 
 Every timer runs on the simulator clock (sim seconds), so faster-than-real-time runs keep PX4's
 timings in sim time. The vehicle publishes its next wake-up time into a shared ``deadlines`` array so
@@ -14,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from offboard.core.setpoint import (FORCE, IGNORE_ACC, IGNORE_POS, IGNORE_VEL, IGNORE_YAW, IGNORE_YAW_RATE,
+                                    MAV_FRAME_BODY_NED, MAV_FRAME_LOCAL_NED)
 from sim_bridge.params import ParamTable
 
 log = logging.getLogger("sim_bridge.commander")
@@ -39,11 +42,6 @@ MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 FORCE_MAGIC = 21196
-
-# type_mask ignore bits
-IGN_POS, IGN_VEL, IGN_ACC = 0b111, 0b111 << 3, 0b111 << 6
-IGN_FORCE, IGN_YAW, IGN_YAW_RATE = 512, 1024, 2048
-MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED = 1, 8
 
 STREAM_MAX_GAP_S = 0.5      # >= 2 Hz
 STREAM_PROOF_S = 1.0        # for more than 1 s before OFFBOARD is entered
@@ -73,10 +71,10 @@ def decode_setpoint(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate
     """
     if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
         return f"frame {frame} not supported"
-    if mask & IGN_FORCE:
+    if mask & FORCE:
         return "force setpoints not supported"
     groups = []
-    for bits, vals in ((IGN_POS, xyz), (IGN_VEL, vxyz), (IGN_ACC, axyz)):
+    for bits, vals in ((IGNORE_POS, xyz), (IGNORE_VEL, vxyz), (IGNORE_ACC, axyz)):
         g = mask & bits
         if g == bits:
             groups.append(None)
@@ -97,8 +95,8 @@ def decode_setpoint(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate
             return "no attitude for BODY_NED"
         vel = body_to_ned @ vel if vel is not None else None
         acc = body_to_ned @ acc if acc is not None else None
-    y = None if mask & IGN_YAW else float(yaw)
-    yr = None if mask & IGN_YAW_RATE else float(yaw_rate)
+    y = None if mask & IGNORE_YAW else float(yaw)
+    yr = None if mask & IGNORE_YAW_RATE else float(yaw_rate)
     if (y is not None and not math.isfinite(y)) or (yr is not None and not math.isfinite(yr)):
         return "non-finite yaw or yaw rate"
     if y is not None:

@@ -3,8 +3,9 @@
 Vectors are local NED (m, m/s, m/s^2), ``(3,)`` float arrays or None where unused; ``yaw`` rad,
 ``yaw_rate`` rad/s. Building one never raises (the safety envelope takes a non-finite setpoint
 and replaces it by a hold); ``check()`` raises ``SetpointError`` for one that must not be sent,
-and every sender calls it before anything reaches a wire. The PX4 type masks and the MAVLink
-encoding live in ``offboard/mavlink/setpoints.py``.
+and every sender calls it before anything reaches a wire. SET_POSITION_TARGET_LOCAL_NED's
+type-mask bits live here, for both sides of the wire: the daemon's masks and encoding
+(``offboard/mavlink/setpoints.py``) and the simulator's decode (``sim_bridge/commander.py``).
 """
 
 from __future__ import annotations
@@ -18,6 +19,16 @@ KINDS = ("velocity", "acceleration", "position", "position_velocity")
 FRAMES = ("local_ned", "body_ned")
 _NEEDS = {"velocity": ("velocity",), "acceleration": ("acceleration",), "position": ("position",),
           "position_velocity": ("position", "velocity")}
+
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask ignore bits, and the two frames PX4 takes (MAV_FRAME)
+IGNORE_X, IGNORE_Y, IGNORE_Z = 1, 2, 4
+IGNORE_VX, IGNORE_VY, IGNORE_VZ = 8, 16, 32
+IGNORE_AX, IGNORE_AY, IGNORE_AZ = 64, 128, 256
+FORCE = 512
+IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
+IGNORE_POS, IGNORE_VEL, IGNORE_ACC = 7, 56, 448  # a whole group
+MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED = 1, 8
 
 
 class SetpointError(ValueError):

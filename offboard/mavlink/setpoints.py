@@ -20,13 +20,9 @@ from ..core.setpoint import Setpoint, SetpointError, vec3  # noqa: F401  (the on
 
 log = logging.getLogger(__name__)
 
-# type_mask ignore bits
-IGNORE_X, IGNORE_Y, IGNORE_Z = 1, 2, 4
-IGNORE_VX, IGNORE_VY, IGNORE_VZ = 8, 16, 32
-IGNORE_AX, IGNORE_AY, IGNORE_AZ = 64, 128, 256
-FORCE = 512
-IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
-_POS, _VEL, _ACC = 7, 56, 448
+from ..core.setpoint import (FORCE, IGNORE_AX, IGNORE_AY, IGNORE_AZ, IGNORE_VX, IGNORE_VY, IGNORE_VZ,  # noqa: F401
+                             IGNORE_X, IGNORE_Y, IGNORE_Z, IGNORE_YAW, IGNORE_YAW_RATE,  # the type-mask bits
+                             IGNORE_ACC as _ACC, IGNORE_POS as _POS, IGNORE_VEL as _VEL)
 
 MASKS = {  # (kind, yaw usage) -> type_mask; the PX4 facts table plus the position variants
     ("velocity", "yaw"): _POS | _ACC | IGNORE_YAW_RATE,  # 2503
