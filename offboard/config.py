@@ -24,9 +24,10 @@ from typing import Any, Literal
 import numpy as np
 
 from .configfile import ConfigError, LocatedYaml, Rule, build, json_schema, spec
+from .core.rotation import ENU_TO_NED
 from .formation import Formation
 from .formation_file import load_formation
-from .reference import ENU_TO_NED, Reference
+from .reference import Reference
 from .safety import Geofence, Limits
 
 SCHEMA_PATH = Path(__file__).with_name("schemas") / "drone-config.schema.json"

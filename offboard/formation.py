@@ -17,10 +17,9 @@ from typing import Iterable
 import numpy as np
 
 from .configfile import ConfigError
+from .core.rotation import ENU_TO_NED  # the one ENU <-> NED
 
 FRAMES = ("ned", "enu")
-# ENU <-> NED is the same involution: (x, y, z) -> (y, x, -z).
-_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
 class FormationError(ConfigError):
@@ -119,7 +118,7 @@ class Formation:
             raise FormationError(f"{self.source}: frame must be one of {FRAMES}, got {frame!r}")
         if frame == self.frame or self.dim != 3:
             return self
-        conv = lambda a: None if a is None else a @ _ENU_NED.T  # noqa: E731
+        conv = lambda a: None if a is None else a @ ENU_TO_NED.T  # the same involution both ways  # noqa: E731
         return Formation(self.name, self.ids, self.leaders, self.edges.copy(), conv(self.bearings),
                          frame, conv(self.leader_positions), conv(self.nominal_positions), self.source)
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..formation import Formation, bearings
 from ..core import metrics
+from ..core.rotation import ned_to_enu
 
 MAX_SIM_LAG_S = 0.5  # warn beyond this: half the bearing age the demo lets daemons accept
 
@@ -86,6 +87,33 @@ def follower_table(formation: Formation, trace: Trace, edge_bound: float, final_
     return rows
 
 
+@dataclass(frozen=True)
+class HeightRow:
+    id: int
+    height_error: float   # mean over the final window of (actual - target) altitude, m (- = too low)
+    lowest_altitude: float  # lowest altitude during the formation flight (t >= 0), m
+
+
+def height_table(formation: Formation, trace: Trace, final_window: float) -> list[HeightRow]:
+    """Per follower: its altitude against the target shape set by the leaders' TRUE positions
+    (mean over the final window; bearing errors cannot show a layer that sags along a weakly stiff
+    bearing mode), and its lowest altitude in formation flight."""
+    fi = formation.follower_idx
+    flying = trace.t >= 0
+    final = flying & (trace.t >= trace.t[-1] - final_window)
+    if not final.any():
+        return []
+    targets = np.stack([formation.target(p[formation.leader_idx]) for p in trace.pos[final]])  # (T', n, 3) NED
+    err = -(trace.pos[final][:, fi, 2] - targets[:, fi, 2]).mean(axis=0)  # altitude = -z
+    low = -trace.pos[flying][:, fi, 2].max(axis=0)
+    return [HeightRow(int(formation.ids[k]), float(err[c]), float(low[c])) for c, k in enumerate(fi)]
+
+
+def height_text(rows: list[HeightRow], final_window: float) -> str:
+    return (f"altitude error vs the leaders' shape, mean of last {final_window:g} s (- = low), lowest altitude: "
+            + ", ".join(f"{r.id}: {r.height_error:+.2f} m ({r.lowest_altitude:.1f} m)" for r in rows))
+
+
 def _fmt(x: float, spec: str = ".3f") -> str:
     return "never" if not math.isfinite(x) else format(x, spec)
 
@@ -130,7 +158,7 @@ def write_figures(out: Path, formation: Formation, trace: Trace, bound: float, t
 
     ids = formation.ids
     leaders = set(formation.leaders)
-    enu = trace.pos[..., [1, 0, 2]] * np.array([1.0, 1.0, -1.0])  # NED -> ENU for an upright plot
+    enu = ned_to_enu(trace.pos)  # for an upright plot
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     paths = []
 
@@ -218,6 +246,7 @@ def report(args, f_ned: Formation, res, out: Path, edge_bound: float) -> int:
         write_table_csv(out / "followers.csv", rows)
         (out / "followers.md").write_text(table_text(rows, edge_bound, args.final_window))
         files += [out / "followers.csv", out / "followers.md"]
+    heights = height_table(f_ned, tr, args.final_window) if tr.t.size else []
     converged = bool(rows) and flown and all(r.converged for r in rows) and not res.crashed
     summary = {
         "formation": f_ned.name, "profile": args.profile,
@@ -228,12 +257,15 @@ def report(args, f_ned: Formation, res, out: Path, edge_bound: float) -> int:
         "interrupted": res.interrupted, "crashed": res.crashed,
         "followers": [r.__dict__ | {"convergence_time": r.convergence_time if math.isfinite(r.convergence_time) else None}
                       for r in rows],
+        "heights": [h.__dict__ for h in heights],
         "cpu": res.cpu, "daemons": res.daemons,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     print()
     if rows:
         _print_table(rows, edge_bound, args.final_window)
+    if heights:
+        print(height_text(heights, args.final_window))
     c = res.cpu
     print(f"run {c['wall_s']:.1f} s wall; CPU: simulator+demo {c['simulator_percent']:.0f} % of a core, "
           f"daemons {c['per_daemon_percent']:.0f} % each ({c['cores_used']:.2f} of {c['cpu_count']} cores in all); "
