@@ -1,8 +1,12 @@
 """The simulator's MAVLink UDP links. Per vehicle k two links, as PX4 SITL: offboard (binds
 PortPlan.vehicle_offboard(k), sends to client_offboard(k)) and GCS (binds vehicle_gcs(k), sends to
-gcs()). Each link answers the peer that last sent it a valid MAVLink frame, and falls back to the
-default remote after ``peer_timeout_s`` of silence (PX4 locks onto its first sender for ever; this
-simulator recovers). Datagrams are handled in the protocol callbacks; no threads, no polling.
+gcs()). Each link answers the client that last addressed this vehicle (a frame with target_system =
+its sysid and component 0 or 1, or a client's HEARTBEAT: GCS, onboard controller or no autopilot);
+frames for other systems, other vehicles' HEARTBEATs and garbage never move it (counted as
+``peer_refused`` when they come from another address). It falls back to the default remote after
+``peer_timeout_s`` of silence from the peer. (PX4 SITL locks onto the sender of the first datagram
+it gets, garbage included, for the rest of its run; a client on the default port sees no difference.)
+Datagrams are handled in the protocol callbacks; no threads, no polling.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ AUTOPILOT_COMPONENT = 1
 OFFBOARD_LINK, GCS_LINK = 0, 1
 MAX_DATAGRAM = 1400  # bytes of MAVLink frames batched into one telemetry datagram (below a 1500 MTU)
 CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mavlink2.mavlink_map.items()}
+_CLIENT_TYPES = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
 
 
 class _VerifyingMAVLink(mavlink2.MAVLink):
@@ -89,8 +94,7 @@ class Link(asyncio.DatagramProtocol):
             if fast is not None:  # the hot path: one valid setpoint frame, decoded without pymavlink
                 f = fast[2]
                 self.counters["frames"] += 1
-                self.peer = (addr[0], addr[1])
-                self.peer_seen = time.monotonic()
+                self._follow(addr, f[13] == self.k + 1 and f[14] in (0, AUTOPILOT_COMPONENT))
                 try:
                     self.dispatcher.handle_setpoint(self, f[13], f[14], f[15], f[12], f[1], f[2], f[3], f[4],
                                                     f[5], f[6], f[7], f[8], f[9], f[10], f[11])
@@ -128,13 +132,27 @@ class Link(asyncio.DatagramProtocol):
                     self.counters["bad_frames"] += 1
                 continue
             self.counters["frames"] += 1
-            self.peer = (addr[0], addr[1])
-            self.peer_seen = time.monotonic()
+            self._follow(addr, self._addresses_me(m))
             try:
                 self.dispatcher.handle(self, m)
             except Exception:
                 self.counters["handler_errors"] += 1
                 log.exception("vehicle %d: error handling %s", self.k + 1, m.get_type())
+
+    def _addresses_me(self, m) -> bool:
+        """A frame a client of this vehicle sends: addressed to it, or a client's HEARTBEAT."""
+        target = getattr(m, "target_system", None)
+        if target is not None:
+            return target == self.k + 1 and getattr(m, "target_component", 0) in (0, AUTOPILOT_COMPONENT)
+        return m.get_type() == "HEARTBEAT" and (m.type in _CLIENT_TYPES or m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID)
+
+    def _follow(self, addr, addresses_me: bool) -> None:
+        peer = (addr[0], addr[1])
+        if peer == self.peer or addresses_me:
+            self.peer = peer
+            self.peer_seen = time.monotonic()
+        else:
+            self.counters["peer_refused"] += 1
 
     def _count_rejections(self, addr) -> bool:
         """Signing rejections since the last call added to the vehicle's ``sig_<reason>`` counters

@@ -25,6 +25,10 @@ from .url import Endpoint, parse_url
 log = logging.getLogger(__name__)
 
 QUEUE_SIZE = 512
+# A followed autopilot's address moves only after it has been silent this long (PX4 or the simulator
+# restarted on another port); while it speaks, a frame with its sysid from elsewhere is refused.
+RETARGET_SILENCE_S = 2.0
+_NOT_AUTOPILOT_TYPES = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
 
 
 def rx_time(msg) -> float:
@@ -124,8 +128,13 @@ class _SerialPort:
 class MavlinkLink:
     """A MAVLink 2 link to one peer (autopilot or simulator).
 
-    ``udpin``: replies go to the last address that sent a valid MAVLink frame (a datagram of
-    garbage never steals the link). ``udpout``: always to the given remote. ``serial``: the tty.
+    ``udpin``: replies go to the followed autopilot (``follow``): its address is taken from its
+    first autopilot HEARTBEAT (its sysid and component, a vehicle type, a real autopilot) and kept;
+    frames of other systems never move it, and a frame with its sysid from another address is
+    refused (counted ``retarget_refused``, logged once per address) unless the known address has
+    been silent for ``RETARGET_SILENCE_S`` and the frame is such a HEARTBEAT (``retargets``).
+    Without ``follow``: the last address that sent a valid frame (garbage never steals the link).
+    ``udpout``: always to the given remote. ``serial``: the tty.
     """
 
     def __init__(self, endpoint: Endpoint, mav: mavlink2.MAVLink) -> None:
@@ -133,7 +142,11 @@ class MavlinkLink:
         self.mav = mav
         self.remote: tuple | None = (endpoint.host, endpoint.port) if endpoint.scheme == "udpout" else None
         self.peers: dict[int, tuple] = {}  # udpin: sysid -> address it last spoke from
-        self.autopilots: dict[int, float] = {}  # sysid -> UNIX time of its last autopilot HEARTBEAT
+        self.autopilots: dict[int, float] = {}  # sysid -> UNIX time of its last autopilot HEARTBEAT (heard, not followed)
+        self.followed: dict[int, int] = {}  # sysid -> autopilot component id: only these move ``remote``
+        self._peer_seen: dict[int, float] = {}  # followed sysid -> monotonic time it last spoke from peers[sysid]
+        self._autopilot_addr: dict[int, tuple] = {}  # sysid -> (address, compid) of its last autopilot HEARTBEAT
+        self._refused_logged: set = set()
         self._transport: asyncio.DatagramTransport | None = None
         self._serial: _SerialPort | None = None
         self._subs: list[tuple[asyncio.Queue, frozenset[str] | None]] = []
@@ -145,7 +158,8 @@ class MavlinkLink:
         self._decode: frozenset[int] | None = None  # None: decode every message
         self._skip_listeners: list = []
         self._stats = dict(rx=0, tx=0, rx_bytes=0, tx_bytes=0, datagrams=0, bad_crc=0, parse_errors=0,
-                           bad_signature=0, unknown=0, dropped=0, tx_unrouted=0, tx_errors=0, rx_errors=0, listener_errors=0)
+                           bad_signature=0, unknown=0, dropped=0, tx_unrouted=0, tx_errors=0, rx_errors=0, listener_errors=0,
+                           retargets=0, retarget_refused=0, before_heartbeat=0)
 
     # ----- opening and closing -----
     @classmethod
@@ -212,7 +226,9 @@ class MavlinkLink:
     def stats(self) -> dict:
         """Counters: rx/tx (messages), rx_bytes/tx_bytes, datagrams, bad_crc, parse_errors,
         bad_signature, unknown (ids not in the dialect), dropped (subscriber queue full),
-        tx_unrouted (udpin before any peer spoke), tx_errors, rx_errors; signing counts."""
+        tx_unrouted (udpin before any peer spoke), tx_errors, rx_errors; retargets (a followed
+        autopilot's address changed), retarget_refused (frames with its sysid from another address,
+        dropped), before_heartbeat (its frames before its first HEARTBEAT, dropped); signing counts."""
         s = dict(self._stats)
         if self.mav.signing.secret_key is not None:
             s.update(sig_good=self.mav.signing.goodsig_count, sig_bad=self.mav.signing.badsig_count,
@@ -263,6 +279,20 @@ class MavlinkLink:
         counted by id in ``skipped_by_id`` and never reach listeners or queues. None: parse all."""
         self._decode = None if msg_ids is None else frozenset(int(m) for m in msg_ids)
 
+    def follow(self, sysid: int, compid: int = 1) -> None:
+        """Route to autopilot ``sysid`` (component ``compid``) only at the address its autopilot
+        HEARTBEAT comes from, and take its frames only from there (see the class docstring)."""
+        self.followed[int(sysid)] = int(compid)
+        known = self.peers.get(sysid)
+        if known is not None and self._autopilot_addr.get(sysid) == (known, compid):
+            self._peer_seen[sysid] = time.monotonic()  # its HEARTBEAT came before we were told to follow
+            if self.endpoint.scheme == "udpin":
+                self.remote = known
+        else:
+            self.peers.pop(sysid, None)  # learnt from an unverified frame: wait for its HEARTBEAT
+            if self.endpoint.scheme == "udpin" and len(self.followed) == 1:
+                self.remote = None
+
     def add_skip_listener(self, fn) -> None:
         """Call ``fn(sysid, now)`` for a skipped frame whose sender address is where that sysid's
         last *parsed* (verified) frame came from: link health counts what it did not decode."""
@@ -290,8 +320,7 @@ class MavlinkLink:
         data = self._peek(data, addr)
         if not data:
             return
-        if self._dispatch(self._parse(data), addr) and self.endpoint.scheme == "udpin":
-            self.remote = addr
+        self._dispatch(self._parse(data), addr)
         # A datagram carries whole frames: a truncated tail must not poison the next one.
         if self.mav.buf_len():
             self._stats["parse_errors"] += 1
@@ -370,11 +399,11 @@ class MavlinkLink:
             if name.startswith("UNKNOWN_"):
                 self._stats["unknown"] += 1
                 continue
+            if addr is not None and not self._route(m, name, addr):
+                continue
             good += 1
             self._stats["rx"] += 1
             m._rx_time = now
-            if addr is not None:
-                self.peers[m.get_srcSystem()] = addr
             if name == "HEARTBEAT" and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
                 self.autopilots[m.get_srcSystem()] = now
             for fn in self._listeners:
@@ -391,6 +420,51 @@ class MavlinkLink:
                     self._stats["dropped"] += 1
                 q.put_nowait(m)
         return good
+
+
+    def _route(self, m, name: str, addr) -> bool:
+        """Learn where ``m``'s sender speaks from; False: a followed sysid from a foreign address
+        (the frame is dropped and counted)."""
+        src = m.get_srcSystem()
+        udpin = self.endpoint.scheme == "udpin"
+        autopilot_hb = (name == "HEARTBEAT" and m.type not in _NOT_AUTOPILOT_TYPES
+                        and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID)
+        if autopilot_hb:
+            self._autopilot_addr[src] = (addr, m.get_srcComponent())
+        want = self.followed.get(src)
+        if want is None:  # a system we do not follow: its own replies only, never the stream
+            self.peers[src] = addr
+            if udpin and not self.followed:
+                self.remote = addr
+            return True
+        known, now = self.peers.get(src), time.monotonic()
+        if known == addr:
+            self._peer_seen[src] = now
+            if udpin:
+                self.remote = addr
+            return True
+        silent = now - self._peer_seen.get(src, -float("inf"))
+        if autopilot_hb and m.get_srcComponent() == want and (known is None or silent > RETARGET_SILENCE_S):
+            if known is None:
+                log.info("MAVLink %s: autopilot sysid %d at %s:%s", self.endpoint, src, *addr[:2])
+            else:
+                self._stats["retargets"] += 1
+                log.warning("MAVLink %s: autopilot sysid %d moved from %s:%s to %s:%s (silent %.1f s)",
+                            self.endpoint, src, *known[:2], *addr[:2], silent)
+            self.peers[src], self._peer_seen[src] = addr, now
+            if udpin:
+                self.remote = addr
+            return True
+        if known is None:
+            self._stats["before_heartbeat"] += 1
+            return False
+        self._stats["retarget_refused"] += 1
+        if addr not in self._refused_logged and len(self._refused_logged) < 64:
+            self._refused_logged.add(addr)
+            log.warning("MAVLink %s: refused %s claiming sysid %d from %s:%s: its autopilot is at %s:%s "
+                        "(counted as retarget_refused; not logged again for this address)",
+                        self.endpoint, name, src, *addr[:2], *known[:2])
+        return False
 
 
 def setup_signing(mav: mavlink2.MAVLink, key: bytes, *, link_id: int = 0,

@@ -240,6 +240,7 @@ class MavlinkVehicle:
         self._owns_link = False
         self.signing = None  # signing.LinkSigning when this vehicle's link signs
         self.url = str(link.endpoint)
+        link.follow(target_system, target_component)  # the stream goes only where this autopilot speaks from
         link.add_listener(self._on_message)
 
     @classmethod
