@@ -1,5 +1,5 @@
 """Simulated bearing camera: each vehicle's bearings to its formation neighbours, from TRUE
-positions and attitudes, as bearing wire datagrams (offboard.bearings.wire).
+positions and attitudes, as bearing wire datagrams (offboard.core.bearing_wire).
 
 The geometry, noise, field of view, range and dropout are the shared camera model
 (offboard.core.camera_model, also used by the SITL virtual camera); this module adds the
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offboard.core.camera_model import CameraModel, perturb  # noqa: F401  (perturb re-exported)
+from offboard.core.camera_model import CameraModel
 from offboard.core.camera_model import CameraParams as ModelParams
 from offboard.core.bearing_wire import encode
 from offboard.formation import Formation

@@ -9,7 +9,8 @@ import pytest
 from offboard.core.bearing_wire import decode
 from offboard.formation import bearings
 from offboard.formation_file import load_formation
-from sim_bridge.camera import Camera, CameraParams, perturb
+from offboard.core.camera_model import perturb
+from sim_bridge.camera import Camera, CameraParams
 from sim_bridge.dynamics import attitude_matrix, quaternion_to_rotation, rotation_to_quaternion
 from offboard.core.layout import lift, shape_ned
 
