@@ -66,14 +66,66 @@ class Geofence:
 def saturate(x: np.ndarray, max_norm: float, max_vertical: float) -> np.ndarray:
     """Clip the vertical component to +-max_vertical, then scale the vector to norm <= max_norm
     (direction kept). x (3,) finite -> (3,)."""
-    y = np.array(x, float)
-    y[2] = min(max(y[2], -max_vertical), max_vertical)
-    big = float(np.max(np.abs(y)))
+    f = _floats3(x)
+    if f is None:  # not a finite (3,): the array version (its documented input is finite)
+        y = np.array(x, float)
+        y[2] = min(max(y[2], -max_vertical), max_vertical)
+        big = float(np.max(np.abs(y)))
+        if big > 0:
+            n = float(np.linalg.norm(y / big)) * big  # scaled first: no overflow for huge inputs
+            if n > max_norm:
+                y = (y / big) * (max_norm / (n / big))
+        return y
+    return np.array(_saturate3(*f, max_norm, max_vertical))
+
+
+# Envelope.apply works on 3-vectors as plain floats: numpy's per-call overhead (~1-10 us for each
+# norm, clip, allclose on a (3,) array) was most of the envelope's cost, the arithmetic is nothing.
+
+
+def _floats3(x) -> tuple[float, float, float] | None:
+    """(x, y, z) as floats if ``x`` is a finite (3,) array (or sequence), else None."""
+    x = np.asarray(x, float)
+    if x.shape != (3,):
+        return None
+    a, b, c = x.tolist()
+    return (a, b, c) if a - a == 0.0 and b - b == 0.0 and c - c == 0.0 else None  # x - x: nan for inf, nan
+
+
+def _list3(x) -> list[float]:
+    return np.asarray(x, float).tolist()
+
+
+def _saturate3(x: float, y: float, z: float, max_norm: float, max_vertical: float) -> tuple[float, float, float]:
+    """``saturate`` of finite floats (the same operations in the same order)."""
+    z = min(max(z, -max_vertical), max_vertical)
+    big = max(abs(x), abs(y), abs(z))
     if big > 0:
-        n = float(np.linalg.norm(y / big)) * big  # scaled first: no overflow for huge inputs
+        a, b, c = x / big, y / big, z / big
+        n = math.sqrt(a * a + b * b + c * c) * big  # scaled first: no overflow for huge inputs
         if n > max_norm:
-            y = (y / big) * (max_norm / (n / big))
-    return y
+            k = max_norm / (n / big)
+            return a * k, b * k, c * k
+    return x, y, z
+
+
+def _close3(a, b) -> bool:
+    """np.allclose(a, b) (rtol 1e-5, atol 1e-8) of two finite 3-tuples."""
+    return (abs(a[0] - b[0]) <= 1e-8 + 1e-5 * abs(b[0]) and abs(a[1] - b[1]) <= 1e-8 + 1e-5 * abs(b[1])
+            and abs(a[2] - b[2]) <= 1e-8 + 1e-5 * abs(b[2]))
+
+
+def _finite_setpoint(sp: Setpoint) -> bool:
+    """``sp.finite()``: some vector given, each a finite (3,)."""
+    vs = [x for x in (sp.position, sp.velocity, sp.acceleration) if x is not None]
+    return bool(vs) and all(_floats3(x) is not None for x in vs)
+
+
+def _with(sp: Setpoint, position=None, velocity=None, acceleration=None) -> Setpoint:
+    """``dataclasses.replace(sp, ...)`` of the given vectors (as (3,) arrays), without its overhead."""
+    return Setpoint(sp.kind, sp.position if position is None else np.array(position),
+                    sp.velocity if velocity is None else np.array(velocity),
+                    sp.acceleration if acceleration is None else np.array(acceleration), sp.yaw, sp.yaw_rate, sp.frame)
 
 
 @dataclass(frozen=True)
@@ -81,6 +133,11 @@ class Envelope:
     limits: Limits = field(default_factory=Limits)
     fence: Geofence = field(default_factory=Geofence)
     hold_kp: float = 1.0  # 1/s, position feedback of a hold
+
+    def __post_init__(self) -> None:
+        # the fence box as floats, once (apply runs every tick)
+        object.__setattr__(self, "_box", (tuple(float(c) for c in self.fence.min),
+                                          tuple(float(c) for c in self.fence.max)))
 
     def hold(self, target, position) -> Setpoint:
         """The defined hold: a velocity setpoint ``hold_kp * (target - position)`` towards
@@ -107,55 +164,66 @@ class Envelope:
         """
         reasons: list[str] = []
         p = np.asarray(position, float) if position is not None else np.full(3, np.nan)
-        v = np.asarray(velocity, float) if velocity is not None else np.full(3, np.nan)
-        if sp.kind not in KINDS or not sp.finite():
+        v = np.asarray(velocity, float) if velocity is not None else None
+        if sp.kind not in KINDS or not _finite_setpoint(sp):
             reasons.append("non-finite")
             sp = self.hold(hold_position if hold_position is not None else p, p)
+        # from here every vector of sp is a finite (3,)
         L, F = self.limits, self.fence
-        lo, hi = F.lo(), F.hi()
-        p_ok = p.shape == (3,) and bool(np.all(np.isfinite(p)))
-        if p_ok and not F.contains(p) and sp.kind != "position":
-            target = np.clip(p, lo + F.margin, np.maximum(hi - F.margin, lo + F.margin))
+        lo, hi = self._box
+        pf = _floats3(p)
+        inside = pf is not None and all(lo[i] <= pf[i] <= hi[i] for i in range(3))
+        if pf is not None and not inside and sp.kind != "position":
+            lo_a, hi_a = np.asarray(lo), np.asarray(hi)
+            target = np.clip(p, lo_a + F.margin, np.maximum(hi_a - F.margin, lo_a + F.margin))
             sp = Setpoint.vel(_direction(target - p) * F.return_speed)
             reasons.append("outside-fence")
-        elif p_ok and sp.kind in ("velocity", "position_velocity", "acceleration"):
+        elif pf is not None and sp.kind != "position":
             # distance to each wall: outward directions are +axis near hi, -axis near lo
-            room_hi, room_lo = hi - p, p - lo
-            scale_hi = np.clip(room_hi / F.margin, 0.0, 1.0) if F.margin > 0 else (room_hi > 0).astype(float)
-            scale_lo = np.clip(room_lo / F.margin, 0.0, 1.0) if F.margin > 0 else (room_lo > 0).astype(float)
+            m = F.margin
+            if m > 0:
+                s_hi = [min(max((hi[i] - pf[i]) / m, 0.0), 1.0) for i in range(3)]
+                s_lo = [min(max((pf[i] - lo[i]) / m, 0.0), 1.0) for i in range(3)]
+            else:
+                s_hi = [float(hi[i] - pf[i] > 0) for i in range(3)]
+                s_lo = [float(pf[i] - lo[i] > 0) for i in range(3)]
             if sp.kind == "acceleration":
-                a = sp.acceleration.copy()
-                v_ok = v.shape == (3,) and bool(np.all(np.isfinite(v)))
-                vv = v if v_ok else np.zeros(3)
-                out_hi = (scale_hi < 1.0) & (a > 0)
-                out_lo = (scale_lo < 1.0) & (a < 0)
-                if np.any(out_hi | out_lo):
-                    a[out_hi] = -F.brake_gain * np.maximum(vv[out_hi], 0.0)
-                    a[out_lo] = -F.brake_gain * np.minimum(vv[out_lo], 0.0)
-                    sp = replace(sp, acceleration=a)
+                a = _list3(sp.acceleration)
+                vv = (_floats3(v) if v is not None else None) or (0.0, 0.0, 0.0)
+                changed = False
+                for i in range(3):
+                    if s_hi[i] < 1.0 and a[i] > 0:
+                        a[i], changed = -F.brake_gain * max(vv[i], 0.0), True
+                    elif s_lo[i] < 1.0 and a[i] < 0:
+                        a[i], changed = -F.brake_gain * min(vv[i], 0.0), True
+                if changed:
+                    sp = _with(sp, acceleration=a)
                     reasons.append("fence-band")
             else:
-                w = sp.velocity.copy()
-                new = np.where(w > 0, w * scale_hi, w * scale_lo)
-                if not np.allclose(new, w):
+                w = _list3(sp.velocity)
+                new = [w[i] * (s_hi[i] if w[i] > 0 else s_lo[i]) for i in range(3)]
+                if not _close3(new, w):
                     reasons.append("fence-band")
-                    sp = replace(sp, velocity=new)
+                    sp = _with(sp, velocity=new)
         if sp.position is not None:
-            clipped = np.clip(sp.position, lo, hi)
-            if not np.array_equal(clipped, sp.position):
+            q = _list3(sp.position)
+            clipped = [min(max(q[i], lo[i]), hi[i]) for i in range(3)]
+            if clipped != q:
                 reasons.append("outside-fence")
-                sp = replace(sp, position=clipped)
+                sp = _with(sp, position=clipped)
         if sp.velocity is not None:
-            s = saturate(sp.velocity, L.max_speed, L.max_vertical_speed)
-            if not np.allclose(s, sp.velocity):
+            w = _list3(sp.velocity)
+            s = _saturate3(*w, L.max_speed, L.max_vertical_speed)
+            if not _close3(s, w):
                 reasons.append("speed")
-            sp = replace(sp, velocity=s)
+            sp = _with(sp, velocity=s)
         if sp.acceleration is not None:
-            s = saturate(sp.acceleration, L.max_accel, L.max_vertical_accel)
-            if not np.allclose(s, sp.acceleration):
+            a = _list3(sp.acceleration)
+            s = _saturate3(*a, L.max_accel, L.max_vertical_accel)
+            if not _close3(s, a):
                 reasons.append("accel")
-            sp = replace(sp, acceleration=s)
-        if not sp.finite():  # cannot happen with finite limits; belt and braces
+            sp = _with(sp, acceleration=s)
+        if not _finite_setpoint(sp):  # cannot happen with finite limits; belt and braces
             reasons.append("non-finite")
             sp = Setpoint.vel(np.zeros(3))
         return sp, reasons
