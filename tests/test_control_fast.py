@@ -1,0 +1,159 @@
+"""The compiled daemon controllers (offboard/control/fast.py) against the numpy classes: every output
+equal to 1e-9 over long scripted sequences (jittered dt, random masks, garbage bearings, NaN and
+inf ages, NaN velocities, resets, holds, saturation), one compiled signature for daemon inputs,
+and the numpy classes' errors."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offboard.config import DAEMON_GAINS
+from offboard.control import EdgeSet, make_controller
+from offboard.control import fast_kernels as FK
+from offboard.control.fast import FAST_LAWS, FastPX4NDO, make_fast_controller
+from offboard.formation_file import load_formation
+
+ROOT = Path(__file__).resolve().parents[1]
+CUBE = ROOT / "configs" / "formations" / "cube.yaml"
+LIMITS = {"max_speed": 3.0, "max_accel": 3.0}
+
+OUTPUTS = {
+    "ndo_px4": ["u", "velocity_command", "v_des", "vdes_dot", "E_hat", "d_hat", "w_hat", "g_dot", "n_valid",
+                "saturated"],
+    "ndo_backstepping": ["u", "alpha", "alphadot", "s", "u_law", "u_filtered", "velocity_command", "E_hat",
+                         "v_hat", "n_valid", "saturated", "alpha_saturated"],
+    "bearing_pd": ["u", "u_law", "g_dot", "n_valid", "saturated"],
+    "bearing_plain": ["u", "velocity_command", "n_valid", "saturated"],
+}
+
+CASES = [
+    ("ndo_px4", {}),
+    ("ndo_px4", {"mode": "acceleration", "predict_ahead_s": 0.05}),
+    ("ndo_px4", {"kw": 0.0, "use_observer": False, "max_speed": None, "observer_arg_limit": None}),
+    ("ndo_backstepping", {}),
+    ("ndo_backstepping", {"observer_input": "filtered", "observer_hold": "zoh", "filter_order": 3}),
+    ("ndo_backstepping", {"max_speed": None, "max_accel": None, "observer_arg_limit": None}),
+    ("bearing_pd", {}),
+    ("bearing_pd", {"max_accel": None}),
+    ("bearing_plain", {}),
+    ("bearing_plain", {"max_speed": None}),
+]
+
+
+def daemon_gains(law: str, extra: dict) -> dict:
+    g = dict(DAEMON_GAINS[law])
+    g.update({k: v for k, v in LIMITS.items() if law != "bearing_pd" or k == "max_accel"})
+    g.update(extra)
+    return g
+
+
+def cube_edges(agent: int) -> EdgeSet:
+    return EdgeSet.for_agents(load_formation(CUBE).embed_3d().to_frame("ned"), [agent])
+
+
+def script(edges: EdgeSet, n: int, seed: int):
+    """(kind, args) events: steps with the daemon's argument kinds and resets, as a daemon sees them."""
+    rng = np.random.default_rng(seed)
+    m = edges.m
+    valid = np.ones(m, bool)
+    v = np.zeros(3)
+    far = 1.0
+    for k in range(n):
+        if k % 250 == 120:
+            yield "reset", (None if k % 500 == 120 else np.array([v]),)
+        if k % 300 == 50:
+            far = rng.choice([0.05, 1.0, 4.0])  # near the formation (integration on) or far (saturation)
+        hold = 400 <= k % 700 < 440  # a bearing hold: nothing valid for a while, then a restart
+        flip = rng.random(m) < 0.08
+        valid = np.where(flip, ~valid, valid)
+        g = edges.g_star + far * rng.normal(size=(m, 3)) * np.array([1.0, 1.0, 0.5])
+        g = g / np.linalg.norm(g, axis=1, keepdims=True)
+        bad = rng.random(m)
+        g[bad < 0.02] = np.nan
+        g[(bad >= 0.02) & (bad < 0.04)] *= 3.0  # far from unit length: sanitised away
+        age = rng.uniform(-0.05, 0.6, m)
+        age[rng.random(m) < 0.1] = np.nan
+        age[rng.random(m) < 0.05] = np.inf
+        v = 0.95 * v + rng.normal(scale=0.15, size=3)
+        v_in = v.copy()
+        if rng.random() < 0.01:
+            v_in[rng.integers(3)] = np.nan
+        v0 = np.array([0.5 * np.sin(0.01 * k), 0.3, 0.0])
+        v0_dot = np.array([0.005 * np.cos(0.01 * k), 0.0, 0.0])
+        dt = 0.02 * rng.uniform(0.5, 2.0) if k % 40 else 0.02
+        yield "step", (dt, g, (valid & ~hold) if k % 97 else None, v_in[None], v0[None], v0_dot[None],
+                       age if k % 89 else None)
+
+
+@pytest.mark.parametrize("law,extra", CASES)
+@pytest.mark.parametrize("agent", [5, 8])
+def test_fast_equals_numpy(law, extra, agent):
+    edges = cube_edges(agent)
+    gains = daemon_gains(law, extra)
+    ref = make_controller(law, edges, gains)
+    fast = make_fast_controller(law, edges, gains)
+    assert type(fast) is FAST_LAWS[law][0]
+    saturated = 0
+    steps = 0
+    for kind, args in script(edges, 2100, seed=agent):
+        if kind == "reset":
+            ref.reset(*args)
+            fast.reset(*args)
+            continue
+        dt, g, valid, v, v0, v0_dot, age = args
+        u_ref = ref.step(dt, g, valid, v, v0, v0_dot, age=age)
+        u_fast = fast.step(dt, g, valid, v, v0, v0_dot, age=age)
+        np.testing.assert_allclose(u_fast, u_ref, rtol=0, atol=1e-9, err_msg=f"{law} step {steps}: u")
+        for name in OUTPUTS[law]:
+            a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(ref, name))
+            assert a.shape == b.shape, (law, name)
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9, err_msg=f"{law} step {steps}: {name}")
+        saturated += bool(np.any(ref.saturated))
+        steps += 1
+    assert steps == 2100
+    if gains.get("max_accel") is not None:
+        assert 0 < saturated < steps  # the limit was reached, and not always
+
+
+@pytest.mark.parametrize("law", list(FAST_LAWS))
+def test_daemon_attributes_match(law):
+    """The daemon reads E_hat, velocity_command and alpha only where they exist (hasattr)."""
+    edges = cube_edges(8)
+    ref, fast = make_controller(law, edges, daemon_gains(law, {})), make_fast_controller(law, edges, daemon_gains(law, {}))
+    for name in ("E_hat", "velocity_command", "alpha"):
+        assert hasattr(fast, name) == hasattr(ref, name), name
+
+
+@pytest.mark.parametrize("law", list(FAST_LAWS))
+def test_one_compiled_signature_for_daemon_inputs(law):
+    """Whatever the daemon passes (valid or not, age or none, views, read-only arrays), the kernel
+    is never compiled again in flight: one signature."""
+    edges = cube_edges(8)
+    fast = make_fast_controller(law, edges, daemon_gains(law, {}))
+    kernel = {"ndo_px4": FK.px4_step, "ndo_backstepping": FK.backstepping_step, "bearing_pd": FK.pd_step,
+              "bearing_plain": FK.plain_step}[law]
+    before = len(kernel.signatures)
+    g = np.broadcast_to(edges.g_star, edges.g_star.shape)  # read-only
+    v = np.zeros((4, 3))[1:2]
+    fast.step(0.02, g, None, v, [[0.0, 0.0, 0.0]], np.zeros((1, 3)), age=None)
+    fast.step(0.02, list(map(list, edges.g_star)), [True] * edges.m, v, v, v, age=[0.1] * edges.m)
+    fast.step(0.02, edges.g_star.astype(np.float32), np.ones(edges.m, int), v, v, v, age=np.zeros(edges.m, int))
+    assert len(kernel.signatures) == before == 1
+
+
+def test_errors_as_numpy():
+    edges = cube_edges(8)
+    fast = make_fast_controller("ndo_px4", edges, daemon_gains("ndo_px4", {}))
+    g = edges.g_star.copy()
+    with pytest.raises(ValueError, match="dt: must be > 0"):
+        fast.step(0.0, g, None, np.zeros((1, 3)), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match=r"v: cannot broadcast shape \(2, 3\)"):
+        fast.step(0.02, g, None, np.zeros((2, 3)), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="no batch axes"):
+        FastPX4NDO(edges, batch_shape=(4,))
+    # batch axes or a law without a compiled twin: the numpy class
+    assert type(make_fast_controller("ndo_px4", edges, {}, batch_shape=(4,))).__name__ == "PX4NDOController"
+    assert type(make_fast_controller("bearing_based_reference", edges)).__name__ == "BearingBasedReference"
+    with pytest.raises(ValueError, match="unknown gain 'k9'"):
+        make_fast_controller("ndo_px4", edges, {"k9": 1.0})
