@@ -50,6 +50,29 @@ LAND_DETECT_S = 2.0         # land detector latency; + COM_DISARM_LAND (2 s) = ~
 NAV_CHECK_S = 0.05          # how often RTL progress is checked
 
 
+# PX4's multicopter return-altitude cone (navigator/rtl.cpp computeReturnAltitude), defaults read
+# from the SIH build (not parameters here): near home RTL does not climb, it returns and lands.
+RTL_CONE_ANG_DEG = 45.0
+RTL_MIN_DIST_M = 10.0
+NAV_ACC_RAD_M = 2.0
+
+
+def rtl_return_height(rel_ned: np.ndarray, return_alt: float) -> float:
+    """PX4's RTL return height above home for a multicopter at ``rel_ned`` (NED, from home):
+    2 x the distance inside NAV_ACC_RAD, the 45-degree cone out to RTL_MIN_DIST (at least
+    2 x NAV_ACC_RAD), RTL_RETURN_ALT beyond; never below the current height, never above
+    RTL_RETURN_ALT unless already higher."""
+    dist, height = float(np.hypot(rel_ned[0], rel_ned[1])), float(-rel_ned[2])
+    h = return_alt
+    if dist <= NAV_ACC_RAD_M:
+        h = 2.0 * dist
+    else:
+        if dist <= RTL_MIN_DIST_M:
+            h = min(dist / math.tan(math.radians(RTL_CONE_ANG_DEG)), h)
+        h = max(h, 2.0 * NAV_ACC_RAD_M)
+    return height if h < height else min(h, return_alt)  # PX4's constrain(h, current, max)
+
+
 @dataclass(frozen=True)
 class Setpoint:
     """A decoded, frame-converted (LOCAL NED) offboard setpoint. ``kind`` is the primary loop."""
@@ -212,7 +235,7 @@ class Commander:
     def _start_rtl(self) -> None:
         self.rtl_phase = "climb"
         pos = self.fleet.pos[self.k]
-        z = min(pos[2], self.home[2] - self.params["RTL_RETURN_ALT"])
+        z = self.home[2] - rtl_return_height(pos - self.home, self.params["RTL_RETURN_ALT"])
         self._rtl_z = z
         self.fleet.command(self.k, "position", pos=np.array([pos[0], pos[1], z]))
 

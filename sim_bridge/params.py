@@ -41,7 +41,7 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_XY_VEL_MAX", MAV_PARAM_TYPE_REAL32, 12.0, 0.0, 20.0),
     ParamSpec("MPC_Z_VEL_MAX_DN", MAV_PARAM_TYPE_REAL32, 1.5, 0.5, 4.0),
     ParamSpec("MPC_Z_VEL_MAX_UP", MAV_PARAM_TYPE_REAL32, 3.0, 0.5, 8.0),
-    ParamSpec("RTL_RETURN_ALT", MAV_PARAM_TYPE_REAL32, 60.0, 0.0, 150.0),
+    ParamSpec("RTL_RETURN_ALT", MAV_PARAM_TYPE_REAL32, 30.0, 0.0, 150.0),  # the SIH build's (main 02e73e3b6f)
 )
 
 

@@ -271,7 +271,7 @@ async def test_rtl_climbs_returns_and_lands(rig):
     sim, c = rig
     await c.param_set("RTL_RETURN_ALT", 4.0, 9)
     task = await enter_offboard(sim, c, vel=(1.5, 0.0, -1.0))
-    await sim.wait_sim(4.0)
+    await sim.wait_sim(7.0)  # > 4 m from home: PX4's return cone allows RTL_RETURN_ALT (4 m)
     task.cancel()
     assert await c.command(176, 1, 4, 5) == 0
     assert sim.mode(0) == "RTL"
