@@ -19,7 +19,7 @@ import json
 import sys
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -29,6 +29,9 @@ from .formation import Formation
 from .formation_file import load_formation
 from .reference import Reference
 from .safety import Geofence, Limits
+
+if TYPE_CHECKING:
+    from .bearings.sources import BearingFeedSecurity
 
 SCHEMA_PATH = Path(__file__).with_name("schemas") / "drone-config.schema.json"
 
@@ -211,7 +214,7 @@ class DroneConfig:
     formation_path: str = ""
     raw: dict = field(default_factory=dict, repr=False, compare=False)  # the validated document
     signing: SigningConfig = field(default_factory=SigningConfig)  # paths absolute
-    bearing_security: object = None  # BearingFeedSecurity of the udp feed (key path absolute)
+    bearing_security: BearingFeedSecurity | None = None  # the udp feed's (key path absolute; set by the loader)
 
     @property
     def is_leader(self) -> bool:
@@ -294,9 +297,7 @@ def _bearing_security(doc: LocatedYaml, b: BearingsConfig, base_dir: Path):
     if key is not None and not Path(key).is_absolute():
         key = str(base_dir / key)
     try:
-        sec = BearingFeedSecurity(host=b.host, allowed_senders=b.allowed_senders, key_file=key,
-                                  require_auth=b.require_auth, replay_window_s=b.replay_window_s,
-                                  sender_rate_hz=b.sender_rate_hz, unproven_rate_hz=b.unproven_rate_hz)
+        sec = BearingFeedSecurity(**{**{k: getattr(b, k) for k in BearingFeedSecurity.KEYS}, "key_file": key})
         sec.load_key()
     except KeyFileError as exc:
         raise doc.error("bearings.key_file", str(exc)) from None

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import AsyncIterator, Protocol, runtime_checkable
 
+from ..config import BearingsConfig
 from ..core.bearing_wire import MAX_DATAGRAM, WireError, decode_frame
 from ..core.measurement import BearingMeasurement
 from ..signing import KeyFileError, read_private_file
@@ -56,6 +57,9 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith
 SOURCE_REASONS = ("not_allowed", "rate_limited", "unauthenticated", "bad_signature", "replayed")
 
 
+_CONFIG = BearingsConfig()  # the feed's defaults: the drone config's dataclass is their one place
+
+
 @dataclass(frozen=True)
 class BearingFeedSecurity:
     """Network settings of one bearing feed (drone config section ``bearings``).
@@ -71,16 +75,16 @@ class BearingFeedSecurity:
     that has delivered a valid frame may send ``sender_rate_hz``; all other senders together
     ``unproven_rate_hz``. Datagrams beyond the budget are dropped before any parsing
     ("rate_limited"), so a flood costs one receive call per datagram and cannot take the time the
-    real camera's frames need.
+    real camera's frames need. The defaults are the drone config's (``offboard.config.BearingsConfig``).
     """
 
-    host: str = "127.0.0.1"
-    allowed_senders: tuple = ()
-    key_file: str | None = None
-    require_auth: bool = False
-    replay_window_s: float = 2.0
-    sender_rate_hz: float = 300.0
-    unproven_rate_hz: float = 600.0
+    host: str = _CONFIG.host
+    allowed_senders: tuple = _CONFIG.allowed_senders
+    key_file: str | None = _CONFIG.key_file
+    require_auth: bool = _CONFIG.require_auth
+    replay_window_s: float = _CONFIG.replay_window_s
+    sender_rate_hz: float = _CONFIG.sender_rate_hz
+    unproven_rate_hz: float = _CONFIG.unproven_rate_hz
 
     KEYS = ("host", "allowed_senders", "key_file", "require_auth", "replay_window_s", "sender_rate_hz",
             "unproven_rate_hz")
@@ -296,10 +300,9 @@ class UdpBearingSource:
     @classmethod
     def for_drone(cls, cfg, security: BearingFeedSecurity | None = None) -> "UdpBearingSource":
         """The feed of one drone config: its port, observer id, neighbours and the book's limits.
-        ``security``: default ``cfg.bearings.security`` when the config has one, else the
-        config's ``bearings.host`` with no allow-list and no key."""
+        ``security``: default ``cfg.bearing_security`` (the config's, key path absolute)."""
         b = cfg.bearings
-        sec = security or getattr(b, "security", None) or BearingFeedSecurity(host=b.host)
+        sec = security or cfg.bearing_security
         return cls(sec.host, b.port, observer_id=cfg.vehicle.id, neighbours=cfg.neighbours,
                    max_age_s=b.max_age_s, max_future_s=b.max_future_s, security=sec)
 
