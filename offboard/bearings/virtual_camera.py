@@ -28,7 +28,6 @@ import os
 import argparse
 import asyncio
 import json
-import math
 import signal
 import socket
 import sys
@@ -301,14 +300,11 @@ class SitlVirtualCamera:
                 self.recorder.row(now, msg.get_srcSystem(), self.formation.ids[k], "estimate",
                                   self._pos[k], self._vel[k])
         elif kind in ("ATTITUDE_QUATERNION", "ATTITUDE"):
-            q = ((msg.q1, msg.q2, msg.q3, msg.q4) if kind == "ATTITUDE_QUATERNION"
-                 else tuple(att.from_euler(msg.roll, msg.pitch, msg.yaw)))
-            norm = math.sqrt(sum(x * x for x in q))
-            if not (math.isfinite(norm) and norm > 0.5):  # NaN/inf in any component makes norm non-finite
+            q = att.attitude_of(kind, msg)
+            if q is None:
                 self.stats["bad_attitude"] += 1
                 return
             self._q[k] = q
-            self._q[k] /= norm
             self._t_att[k] = now
             self.stats["attitudes"] += 1
         elif kind == "HEARTBEAT":

@@ -8,9 +8,13 @@ All functions broadcast over leading axes: quaternions ``(..., 4)``, vectors ``(
 
 from __future__ import annotations
 
+import math
+from bisect import bisect_left
+
 import numpy as np
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+_IDENTITY = (1.0, 0.0, 0.0, 0.0)
 ENU_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # its own inverse
 
 
@@ -79,6 +83,23 @@ def from_euler(roll, pitch, yaw) -> np.ndarray:
                      cr * cp * sy - sr * sp * cy], axis=-1)
 
 
+def attitude_of(name: str, msg, min_norm: float = 0.5) -> np.ndarray | None:
+    """The unit quaternion (4,) body -> NED that a MAVLink ``ATTITUDE_QUATERNION`` (q1..q4) or
+    ``ATTITUDE`` (roll, pitch, yaw rad) message ``msg`` carries; None for any other ``name`` and
+    for an unusable attitude (a non-finite component, or norm <= ``min_norm``). The one decode of
+    both messages; duck-typed (any object with those fields), no pymavlink here."""
+    if name == "ATTITUDE_QUATERNION":
+        q = [float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4)]
+    elif name == "ATTITUDE":
+        q = from_euler(msg.roll, msg.pitch, msg.yaw).tolist()
+    else:
+        return None
+    norm = math.sqrt(sum(x * x for x in q))
+    if not (math.isfinite(norm) and norm > min_norm):  # NaN/inf in any component makes norm non-finite
+        return None
+    return np.array(q) / norm
+
+
 def to_euler(q) -> np.ndarray:
     """(..., 3) roll, pitch, yaw (rad) of unit quaternions."""
     w, x, y, z = np.moveaxis(np.asarray(q, float), -1, 0)
@@ -125,10 +146,13 @@ class AttitudeHistory:
             raise ValueError(f"tolerance_s must be >= 0, got {tolerance_s}")
         self.maxlen = int(maxlen)
         self.tolerance_s = float(tolerance_s)
-        self._t = np.zeros(self.maxlen)
-        self._q = np.zeros((self.maxlen, 4))
+        # each sample is written twice, at k and k + maxlen: the samples in time order are then
+        # always one slice, [head - count + maxlen, head + maxlen), with no copy
+        self._t = np.zeros(2 * self.maxlen)
+        self._q = np.zeros((2 * self.maxlen, 4))
         self._head = 0  # next slot to write
         self._count = 0
+        self._last_t = -math.inf
         self.rejected = 0
 
     def __len__(self) -> int:
@@ -136,22 +160,24 @@ class AttitudeHistory:
 
     def add(self, t: float, q) -> bool:
         q = np.asarray(q, dtype=float)
-        norm = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
-        if not (np.isfinite(t) and np.all(np.isfinite(q)) and norm > 1e-9):
+        if q.shape == (4,):
+            w, x, y, z = q.tolist()
+            norm = math.sqrt(w * w + x * x + y * y + z * z)
+        else:
+            norm = 0.0
+        if not (math.isfinite(t) and norm > 1e-9 and math.isfinite(norm)) or t < self._last_t:
             self.rejected += 1
             return False
-        if self._count and t < self._t[(self._head - 1) % self.maxlen]:
-            self.rejected += 1
-            return False
-        self._t[self._head] = t
-        self._q[self._head] = q / norm
-        self._head = (self._head + 1) % self.maxlen
-        self._count = min(self._count + 1, self.maxlen)
+        k, m = self._head, self.maxlen
+        self._t[k] = self._t[k + m] = self._last_t = float(t)
+        self._q[k] = self._q[k + m] = (w / norm, x / norm, y / norm, z / norm)
+        self._head = (k + 1) % m
+        self._count = min(self._count + 1, m)
         return True
 
     def _ordered(self) -> tuple[np.ndarray, np.ndarray]:
-        idx = (self._head - self._count + np.arange(self._count)) % self.maxlen
-        return self._t[idx], self._q[idx]
+        a = self._head - self._count + self.maxlen
+        return self._t[a:a + self._count], self._q[a:a + self._count]
 
     @property
     def span(self) -> tuple[float, float] | None:
@@ -167,22 +193,55 @@ class AttitudeHistory:
         return float(self._t[k]), self._q[k].copy()
 
     def at_many(self, ts) -> tuple[np.ndarray, np.ndarray]:
-        """Attitudes (k, 4) at times (k,) and a (k,) bool mask of which are known."""
-        ts = np.asarray(ts, dtype=float).reshape(-1)
-        out = np.tile(IDENTITY, (ts.size, 1))
+        """Attitudes (k, 4) at times (k,) and a (k,) bool mask of which are known.
+
+        Each time in plain floats (bisection, slerp): ``ts`` are one camera frame's few stamps,
+        where numpy's per-call overhead was the whole cost."""
+        ts = np.asarray(ts, dtype=float).reshape(-1).tolist()
         if not self._count:
-            return out, np.zeros(ts.size, bool)
+            return np.tile(IDENTITY, (len(ts), 1)), np.zeros(len(ts), bool)
         t, q = self._ordered()
-        ok = np.isfinite(ts) & (ts >= t[0] - self.tolerance_s) & (ts <= t[-1] + self.tolerance_s)
-        tc = np.clip(np.where(ok, ts, t[0]), t[0], t[-1])
-        hi = np.clip(np.searchsorted(t, tc, side="left"), 0, t.size - 1)
-        lo = np.maximum(hi - 1, 0)
-        dt = t[hi] - t[lo]
-        s = np.where(dt > 0, (tc - t[lo]) / np.where(dt > 0, dt, 1.0), 0.0)
-        s = np.where(hi == lo, 0.0, s)
-        out[ok] = slerp(q[lo[ok]], q[hi[ok]], s[ok])
-        return out, ok
+        n, t0, t1, tol = t.size, float(t[0]), float(t[-1]), self.tolerance_s
+        rows, ok = [], []
+        for x in ts:
+            if not (t0 - tol <= x <= t1 + tol):  # also NaN
+                rows.append(_IDENTITY)
+                ok.append(False)
+                continue
+            tc = min(max(x, t0), t1)
+            hi = min(bisect_left(t, tc), n - 1)
+            lo = max(hi - 1, 0)
+            tl = float(t[lo])
+            dt = float(t[hi]) - tl
+            rows.append(_slerp1(q[lo].tolist(), q[hi].tolist(), (tc - tl) / dt if dt > 0 else 0.0))
+            ok.append(True)
+        return np.array(rows, float).reshape(-1, 4), np.array(ok, bool)
 
     def at(self, t: float) -> np.ndarray | None:
         q, ok = self.at_many([t])
         return q[0] if ok[0] else None
+
+
+def _slerp1(q0: list, q1: list, s: float) -> tuple:
+    """``slerp`` of two unit quaternions (plain floats, the same formula)."""
+    dot = q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3]
+    if dot < 0:  # q and -q are the same rotation
+        q1, dot = [-c for c in q1], -dot
+    theta = math.acos(min(max(dot, -1.0), 1.0))
+    sin_t = math.sin(theta)
+    if sin_t < 1e-6:  # nearly equal: linear interpolation is exact enough and avoids 0/0
+        w0, w1 = 1 - s, s
+    else:
+        w0, w1 = math.sin((1 - s) * theta) / sin_t, math.sin(s * theta) / sin_t
+    o = [w0 * a + w1 * b for a, b in zip(q0, q1)]
+    norm = math.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2] + o[3] * o[3])
+    return o[0] / norm, o[1] / norm, o[2] / norm, o[3] / norm
+
+
+def rotate1(q, v) -> tuple[float, float, float]:
+    """``rotate`` of one quaternion (w, x, y, z) and one vector as plain floats (the DCM of ``to_dcm``)."""
+    w, x, y, z = q
+    a, b, c = v
+    return ((1 - 2 * (y * y + z * z)) * a + 2 * (x * y - w * z) * b + 2 * (x * z + w * y) * c,
+            2 * (x * y + w * z) * a + (1 - 2 * (x * x + z * z)) * b + 2 * (y * z - w * x) * c,
+            2 * (x * z - w * y) * a + 2 * (y * z + w * x) * b + (1 - 2 * (x * x + y * y)) * c)
