@@ -144,7 +144,8 @@ class Link(asyncio.DatagramProtocol):
         target = getattr(m, "target_system", None)
         if target is not None:
             return target == self.k + 1 and getattr(m, "target_component", 0) in (0, AUTOPILOT_COMPONENT)
-        return m.get_type() == "HEARTBEAT" and (m.type in _CLIENT_TYPES or m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID)
+        return m.get_type() == "HEARTBEAT" and (m.type in _CLIENT_TYPES
+                                                or m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID)
 
     def _follow(self, addr, addresses_me: bool) -> None:
         peer = (addr[0], addr[1])

@@ -1,6 +1,7 @@
 """Hostile MAVLink (benchmarks/mavlink_fuzz.py, smaller) at the simulator's ports and at a flying
 follower's autopilot port: nothing crashes, memory stays bounded, the daemon's stream keeps its
-target, foreign commands change nothing, the formation keeps its error."""
+target, neither the daemon nor the simulator sends anything to the garbage sender, foreign
+commands change nothing, the formation keeps its error."""
 
 from __future__ import annotations
 
@@ -83,8 +84,17 @@ def test_formation_keeps_its_error(flight):
                                                                              f["truth_error_median"])
 
 
-@pytest.mark.xfail(reason="offboard/mavlink/link.py: a udpin link's remote follows any valid frame (here a "
-                          "HEARTBEAT from sysid 200), so the daemon's untargeted messages (its HEARTBEAT) "
-                          "go to the garbage sender until the autopilot speaks again (issue 11)")
 def test_daemon_sends_nothing_to_the_garbage_sender(flight):
-    assert flight["fuzz"]["sender"]["received_daemon_socket"] == {}
+    # the daemon's link follows only its autopilot (offboard/mavlink/link.py, follow): foreign
+    # HEARTBEATs and frames never move where its stream and its own HEARTBEAT go
+    f = flight["fuzz"]
+    assert f["sender"]["received_daemon_socket"] == {}, f["sender"]["received_daemon_socket"]
+    assert f["daemon_remote"][0] == f["daemon_remote"][1], f["daemon_remote"]
+
+
+def test_simulator_sends_nothing_to_the_garbage_sender(flight):
+    # the simulator's links follow only a client addressing the vehicle (sim_bridge/links.py):
+    # frames for sysid 200, other vehicles' HEARTBEATs and garbage never take its telemetry
+    f = flight["fuzz"]
+    assert f["sender"]["received_sim_socket"] == {}, f["sender"]["received_sim_socket"]
+    assert sum(s.get("peer_refused", 0) for s in f["sim"]) > 0, f["sim"]

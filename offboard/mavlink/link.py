@@ -142,7 +142,7 @@ class MavlinkLink:
         self.mav = mav
         self.remote: tuple | None = (endpoint.host, endpoint.port) if endpoint.scheme == "udpout" else None
         self.peers: dict[int, tuple] = {}  # udpin: sysid -> address it last spoke from
-        self.autopilots: dict[int, float] = {}  # sysid -> UNIX time of its last autopilot HEARTBEAT (heard, not followed)
+        self.autopilots: dict[int, float] = {}  # sysid -> UNIX time of its last autopilot HEARTBEAT (heard)
         self.followed: dict[int, int] = {}  # sysid -> autopilot component id: only these move ``remote``
         self._peer_seen: dict[int, float] = {}  # followed sysid -> monotonic time it last spoke from peers[sysid]
         self._autopilot_addr: dict[int, tuple] = {}  # sysid -> (address, compid) of its last autopilot HEARTBEAT
@@ -158,8 +158,8 @@ class MavlinkLink:
         self._decode: frozenset[int] | None = None  # None: decode every message
         self._skip_listeners: list = []
         self._stats = dict(rx=0, tx=0, rx_bytes=0, tx_bytes=0, datagrams=0, bad_crc=0, parse_errors=0,
-                           bad_signature=0, unknown=0, dropped=0, tx_unrouted=0, tx_errors=0, rx_errors=0, listener_errors=0,
-                           retargets=0, retarget_refused=0, before_heartbeat=0)
+                           bad_signature=0, unknown=0, dropped=0, tx_unrouted=0, tx_errors=0, rx_errors=0,
+                           listener_errors=0, retargets=0, retarget_refused=0, before_heartbeat=0)
 
     # ----- opening and closing -----
     @classmethod
@@ -420,7 +420,6 @@ class MavlinkLink:
                     self._stats["dropped"] += 1
                 q.put_nowait(m)
         return good
-
 
     def _route(self, m, name: str, addr) -> bool:
         """Learn where ``m``'s sender speaks from; False: a followed sysid from a foreign address
