@@ -9,13 +9,14 @@ measurement is counted under one reason code (``DROP_REASONS``; see docs/bearing
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..core import rotation as att
-from ..core.measurement import PROBLEM_CODES, BearingMeasurement
+from ..core.measurement import FRAMES, PROBLEM_CODES, BearingMeasurement
 from ..core.rotation import AttitudeHistory
 
 DROP_REASONS = PROBLEM_CODES + ("wrong_observer", "unknown_neighbour", "future", "stale",
@@ -46,6 +47,19 @@ class BearingSnapshot:
     @property
     def n_valid(self) -> int:
         return int(self.valid.sum())
+
+
+def _plainly_valid(m: BearingMeasurement) -> bool:
+    """True only where ``m.check()`` certainly finds nothing (the common, well-formed case, in
+    plain floats); False sends the measurement to ``check()``, which names the problem."""
+    v, ts, sig = m.vector, m.timestamp, m.sigma
+    if (m.frame not in FRAMES or type(v) is not np.ndarray or v.dtype != np.float64 or v.shape != (3,)
+            or m.covariance is not None or type(m.predicted) is not bool or m.observer == m.neighbour
+            or not isinstance(ts, float) or not ts - ts == 0.0
+            or not (sig is None or (isinstance(sig, float) and sig >= 0 and sig - sig == 0.0))):
+        return False
+    x, y, z = v.tolist()
+    return abs(x * x + y * y + z * z - 1.0) < 1.9e-3  # |norm - 1| < 0.95e-3, inside check()'s 1e-3 (NaN: False)
 
 
 def equivalent_sigma(m: BearingMeasurement, default: float) -> float:
@@ -107,7 +121,9 @@ class BearingBook:
             if not isinstance(m, BearingMeasurement):
                 drop("bad_shape", m, f"not a BearingMeasurement: {type(m).__name__}")
                 continue
-            found = m.check()  # the unit-norm tolerance is BearingMeasurement's, the only one
+            # the unit-norm tolerance is BearingMeasurement's, the only one; check() only when the
+            # plain-float look is not sure (it names the problem)
+            found = None if _plainly_valid(m) else m.check()
             if found is not None:
                 drop(found[0], m, found[1])
             elif m.observer != self.observer_id:
@@ -123,35 +139,42 @@ class BearingBook:
             else:
                 keep.append((self._slot[m.neighbour], m))
 
+        accepted = 0
         if keep:
-            slots = np.array([s for s, _ in keep], dtype=int)
-            g = np.array([np.asarray(m.vector, float) for _, m in keep])
-            ts = np.array([m.timestamp for _, m in keep])
-            body = np.array([m.frame == "frd" for _, m in keep])
-            ok = np.ones(len(keep), bool)
-            if body.any():
+            # a frame holds a few bearings: plain floats per bearing (numpy's per-call overhead
+            # was 10x the arithmetic), one attitude lookup for the frame's FRD ones
+            ts = [float(m.timestamp) for _, m in keep]
+            g = [np.asarray(m.vector, float).tolist() for _, m in keep]
+            ok = [True] * len(keep)
+            body = [r for r, (_, m) in enumerate(keep) if m.frame == "frd"]
+            if body:
                 if attitude is None:
-                    q, known = np.tile(att.IDENTITY, (int(body.sum()), 1)), np.zeros(int(body.sum()), bool)
+                    q, known = [att.IDENTITY.tolist()] * len(body), [False] * len(body)
                 else:
-                    q, known = attitude.at_many(ts[body])
-                g[body] = att.rotate(q, g[body])
-                ok[np.flatnonzero(body)[~known]] = False
-            g /= np.linalg.norm(g, axis=-1, keepdims=True)  # within check()'s tolerance: make exactly unit
-            for r in np.flatnonzero(~ok):
-                drop("no_attitude", keep[r][1], f"no attitude at t = {ts[r]:.3f}")
+                    qa, ka = attitude.at_many([ts[r] for r in body])
+                    q, known = qa.tolist(), ka.tolist()
+                for r, qr, kr in zip(body, q, known):
+                    g[r] = att.rotate1(qr, g[r])
+                    ok[r] = kr
+            for r in range(len(keep)):  # within check()'s tolerance: make exactly unit
+                x, y, z = g[r]
+                n = math.sqrt(x * x + y * y + z * z)
+                g[r] = (x / n, y / n, z / n)
+            for r in range(len(keep)):
+                if not ok[r]:
+                    drop("no_attitude", keep[r][1], f"no attitude at t = {ts[r]:.3f}")
             # in timestamp order so that the newest of the batch wins; ties: the later one wins
-            order = [r for r in np.argsort(ts, kind="stable") if ok[r]]
-            accepted = 0
-            for r in order:
-                s, m = slots[r], keep[r][1]
-                if ts[r] < self._t[s]:
-                    drop("out_of_order", m, f"older than the bearing held ({self._t[s] - ts[r]:.3f} s)")
+            for r in sorted(range(len(keep)), key=ts.__getitem__):
+                if not ok[r]:
+                    continue
+                s, m = keep[r]
+                held = float(self._t[s])
+                if ts[r] < held:
+                    drop("out_of_order", m, f"older than the bearing held ({held - ts[r]:.3f} s)")
                     continue
                 self._g[s], self._t[s], self._pred[s] = g[r], ts[r], m.predicted
                 self._sigma[s] = equivalent_sigma(m, self.default_sigma_rad)
                 accepted += 1
-        else:
-            accepted = 0
         self.accepted_total += accepted
         self.dropped_totals.update(dropped)
         return IngestReport(accepted, dict(dropped), first[0] if first else None)
