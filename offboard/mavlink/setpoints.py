@@ -14,9 +14,11 @@ import logging
 import time
 
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from ..core.setpoint import Setpoint, SetpointError, vec3  # noqa: F401  (the one Setpoint type)
+from .setpoint_frame import PackedSetpoint
 
 log = logging.getLogger(__name__)
 
@@ -49,9 +51,43 @@ def type_mask(sp: Setpoint) -> int:
 
 def checked(sp: Setpoint) -> Setpoint:
     """``sp`` if it may be sent (finite, known frame, a PX4 mask exists); SetpointError otherwise."""
-    sp.check()
+    if _plainly_sendable(sp) is None:
+        sp.check()  # names the problem (or passes an unusual but valid one)
     type_mask(sp)
     return sp
+
+
+_VECTORS = {"velocity": (False, True, False), "acceleration": (False, False, True), "position": (True, False, False),
+            "position_velocity": (True, True, False)}  # kind -> (position, velocity, acceleration) needed
+
+
+def _plainly_sendable(sp: Setpoint) -> tuple | None:
+    """The nine vector components (zeros where unused) when ``sp`` is plainly what ``check()``
+    passes (the common case, in plain floats: each vector a finite float (3,) array, yaw and
+    yaw_rate None or a finite float, not both, a known frame); None sends it to ``check()``."""
+    need = _VECTORS.get(sp.kind)
+    if need is None or sp.frame not in FRAMES or (sp.yaw is not None and sp.yaw_rate is not None):
+        return None
+    for a in (sp.yaw, sp.yaw_rate):
+        if a is not None and not (type(a) is float and a - a == 0.0):
+            return None
+    out: list = []
+    for x, needed in zip((sp.position, sp.velocity, sp.acceleration), need):
+        if x is None:
+            if needed:
+                return None
+            out += _ZERO3
+            continue
+        if type(x) is not np.ndarray or x.dtype != np.float64 or x.shape != (3,):
+            return None
+        a, b, c = x.tolist()
+        if not (a - a == 0.0 and b - b == 0.0 and c - c == 0.0):  # NaN or inf
+            return None
+        out += (a, b, c)
+    return tuple(out)
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
 
 
 def encode(sp: Setpoint, mav: mavlink2.MAVLink, target_system: int, target_component: int = 1,
@@ -88,9 +124,16 @@ def position_velocity(p, v, yaw: float | None = None) -> Setpoint:
 
 
 def send_setpoint(vehicle, sp: Setpoint) -> None:
-    """Encode ``sp`` for ``vehicle`` (a MavlinkVehicle) and send it once."""
-    vehicle.send(encode(sp, vehicle.link.mav, vehicle.target_system, vehicle.target_component,
-                        vehicle.time_boot_ms()))
+    """Encode ``sp`` for ``vehicle`` (a MavlinkVehicle) and send it once (checked here again:
+    nothing non-finite is encoded; packed from the precompiled layout, ``setpoint_frame``)."""
+    checked(sp)
+    vec = _plainly_sendable(sp)
+    if vec is None:  # valid but unusual (e.g. a list for a vector): pymavlink's encoder
+        vehicle.send(encode(sp, vehicle.link.mav, vehicle.target_system, vehicle.target_component,
+                            vehicle.time_boot_ms()))
+        return
+    vehicle.send(PackedSetpoint(vehicle.time_boot_ms() & 0xFFFFFFFF, vehicle.target_system, vehicle.target_component,
+                                FRAMES[sp.frame], type_mask(sp), *vec, sp.yaw or 0.0, sp.yaw_rate or 0.0))
 
 
 class SetpointSender:
