@@ -8,13 +8,14 @@ import asyncio
 import json
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..core.setpoint import SetpointError
 from ..reference import LeaderTracker
 from ..safety import Mode
+from ..tasks import beside
 from . import policy
 from .record import EXIT_LEFT_OFFBOARD
 
@@ -91,18 +92,7 @@ async def fly(d) -> str:
         except Exception as e:  # re-raised by the loop, as itself
             return e
 
-    error: Exception | None = None
-    async with asyncio.TaskGroup() as tg:
-        task = tg.create_task(watch(), name=f"watch-{d.id}")
-        try:
-            result = await _loop(d, task)
-        except Exception as e:  # raised after the group, as itself (not as an ExceptionGroup)
-            error = e
-        finally:
-            task.cancel()
-    if error is not None:
-        raise error
-    return result
+    return await beside(watch(), lambda task: _loop(d, task), f"watch-{d.id}")
 
 
 def _stalled(watch: asyncio.Task) -> bool:
@@ -195,6 +185,10 @@ def _enter_flying_state(d) -> None:
         d.transition(Mode.FLYING, "flying the formation")
 
 
+_NAN3 = np.full(3, np.nan)
+_NAN3.flags.writeable = False  # the ehat of a law without an observer (logged as nan)
+
+
 def _finite(x) -> bool:
     return bool(np.all(np.isfinite(x)))
 
@@ -223,7 +217,6 @@ def tick(d, mono: float, now: float, tm: float | None) -> None:
     mode = d.sup.mode
 
     alpha = ehat = None
-    x = policy.Situation(mode, p, v, dt, d.hold_point)
     if mode == Mode.FLYING and cfg.is_leader:
         if ls.tracker is None:
             start = cfg.reference_config.start_position
@@ -232,16 +225,19 @@ def tick(d, mono: float, now: float, tm: float | None) -> None:
             # p_ref(t) = p_start + integral of v0 from the *shared* start: a leader that joins
             # late catches up (saturated), so the leaders stay where the formation needs them
             ls.tracker = LeaderTracker(cfg.reference, np.asarray(p_start, float), cfg.control.leader_kp)
-        x = replace(x, p_ref=ls.tracker.p_ref(tm), v0=v0)
+        x = policy.Situation(mode, p, v, dt, d.hold_point, p_ref=ls.tracker.p_ref(tm), v0=v0)
     elif mode == Mode.FLYING:
         ctrl = d.ctrl
         u = np.asarray(ctrl.step(dt, snap.g, snap.valid, v[None], v0[None], v0_dot[None], age=snap.age))[0]
-        ehat = np.asarray(getattr(ctrl, "E_hat", np.full((1, 3), np.nan)))[0]
+        e_hat = getattr(ctrl, "E_hat", None)
+        ehat = _NAN3 if e_hat is None else np.asarray(e_hat)[0]
         vc = None
         if cfg.control.setpoint != "acceleration" and hasattr(ctrl, "velocity_command"):
             alpha = np.asarray(ctrl.alpha)[0] if hasattr(ctrl, "alpha") else None
             vc = np.asarray(ctrl.velocity_command)[0]
-        x = replace(x, u=u, velocity_command=vc)
+        x = policy.Situation(mode, p, v, dt, d.hold_point, u=u, velocity_command=vc)
+    else:
+        x = policy.Situation(mode, p, v, dt, d.hold_point)
     sp, ls.policy = policy.decide(d.policy, x, ls.policy)
 
     safe, reasons = d.envelope.apply(sp, p, v, hold_position=d.hold_point)

@@ -19,6 +19,7 @@ import math
 import time
 from collections.abc import Callable
 
+from ..tasks import beside
 from .px4 import MavlinkVehicle, SysidMismatch
 from .setpoints import Setpoint, SetpointError, send_setpoint, velocity
 
@@ -71,20 +72,10 @@ async def enter_offboard(vehicle: MavlinkVehicle, setpoint_fn: Callable[[], Setp
         except Exception as e:
             died.append(e)
 
-    error: Exception | None = None
-    async with asyncio.TaskGroup() as tg:  # the stream is a child: it ends with this call
-        task = tg.create_task(stream(), name=f"handshake-stream-{sysid}")
-        try:
-            result = await _attempts(vehicle, setpoint_fn, current, counts, died, climb_to, proof_of_life_s,
-                                     retries, backoff, log, climb_speed, climb_tolerance, climb_timeout,
-                                     mode_timeout, t_start)
-        except Exception as e:  # raised after the group, as itself (not as an ExceptionGroup)
-            error = e
-        finally:
-            task.cancel()
-    if error is not None:
-        raise error
-    return result
+    # the stream is a child task: it ends with this call
+    return await beside(stream(), lambda _task: _attempts(
+        vehicle, setpoint_fn, current, counts, died, climb_to, proof_of_life_s, retries, backoff, log, climb_speed,
+        climb_tolerance, climb_timeout, mode_timeout, t_start), f"handshake-stream-{sysid}")
 
 
 async def _attempts(vehicle, setpoint_fn, current, counts, died, climb_to, proof_of_life_s, retries, backoff,
