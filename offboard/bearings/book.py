@@ -23,6 +23,18 @@ DROP_REASONS = PROBLEM_CODES + ("wrong_observer", "unknown_neighbour", "future",
                                 "no_attitude", "predicted", "out_of_order")
 
 
+class ArrivedFrame(list):
+    """One camera frame's measurements (a list, as every source yields) and ``arrival``: when its
+    datagram reached this host (UNIX s; the kernel's receive stamp, SO_TIMESTAMPNS, where the
+    source has one). The daemon's latency figure starts there."""
+
+    __slots__ = ("arrival",)
+
+    def __init__(self, measurements, arrival: float) -> None:
+        super().__init__(measurements)
+        self.arrival = arrival
+
+
 @dataclass(frozen=True)
 class IngestReport:
     accepted: int

@@ -35,6 +35,7 @@ from ..config import BearingsConfig
 from ..core.bearing_wire import MAX_DATAGRAM, WireError, decode_frame
 from ..core.measurement import BearingMeasurement
 from ..signing import KeyFileError, read_private_file
+from .book import ArrivedFrame
 
 _CLOSED = object()
 AUTH_MAGIC = b"BHS1"  # authenticated datagram: AUTH_MAGIC + HMAC-SHA256(key, payload) (32 bytes) + payload
@@ -504,4 +505,4 @@ class UdpBearingSource:
         self.stats["frames"] += 1
         self.stats["measurements"] += len(wf.measurements)
         assert self._queue is not None
-        self._queue.put(wf.measurements)
+        self._queue.put(ArrivedFrame(wf.measurements, now))  # now: the kernel's arrival stamp
