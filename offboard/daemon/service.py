@@ -149,8 +149,8 @@ class Daemon:
     async def _bearing_task(self, source) -> None:
         async for frame in source:
             t_in = time.time()
-            if self.perf is not None:
-                self.perf.frame_in(t_in)
+            if self.perf is not None:  # from the datagram's arrival (kernel stamp) where the source has it
+                self.perf.frame_in(getattr(frame, "arrival", None) or t_in)
             rep = self.book.ingest(frame, t_in, self.vehicle.attitude)
             if rep.accepted:
                 self.fresh_frame = True
