@@ -114,6 +114,19 @@ def _saturation(sumsq, finite, limit):
     return 1.0, False
 
 
+@njit(cache=True, inline="always", fastmath=FAST)
+def _saturate_row(row, d, limit):
+    """saturate_norm of ``row[:d]`` in place (a non-finite row becomes zero)."""
+    s = 0.0
+    fin = True
+    for a in range(d):
+        s += row[a] * row[a]
+        fin = fin and np.isfinite(row[a])
+    scale, zero = _saturation(s, fin, limit)
+    for a in range(d):
+        row[a] = 0.0 if zero else row[a] * scale
+
+
 @njit(cache=True, fastmath=FAST)
 def _observer(vh, E, v, uo, gains):
     """One control interval of the sinh NDO for all elements of one run (rows (nf, d)), in place."""
@@ -358,15 +371,9 @@ def _run(b, k0, k1, n_ctrl, n_sub, Tc, dt, log_every,
                 for m in range(M):
                     last[b, m] = ok[m]
                 for q in range(nf):
-                    s = 0.0
-                    fin = True
                     for a in range(d):
                         alpha[q, a] = gains[K1] * bt[q, a]
-                        s += alpha[q, a] * alpha[q, a]
-                        fin = fin and np.isfinite(alpha[q, a])
-                    scale, zero = _saturation(s, fin, gains[VMAX])
-                    for a in range(d):
-                        alpha[q, a] = 0.0 if zero else alpha[q, a] * scale
+                    _saturate_row(alpha[q], d, gains[VMAX])
                 for q in range(nf):
                     for a in range(d):
                         if not dinit[b]:
@@ -379,14 +386,7 @@ def _run(b, k0, k1, n_ctrl, n_sub, Tc, dt, log_every,
                         dy[b, q, a] = ad
                         sq = (vf[b, q, a] - v0[a]) - alpha[q, a]
                         row_u[a] = (((-gains[K2] * sq + ad) + gains[KCROSS] * bt[q, a]) - E[b, q, a]) + v0d[a]
-                    s = 0.0
-                    fin = True
-                    for a in range(d):
-                        s += row_u[a] * row_u[a]
-                        fin = fin and np.isfinite(row_u[a])
-                    scale, zero = _saturation(s, fin, amax)
-                    for a in range(d):
-                        row_u[a] = 0.0 if zero else row_u[a] * scale
+                    _saturate_row(row_u, d, amax)
                     for a in range(d):
                         u[b, q, a] = row_u[a]
                         y = row_u[a]        # Butterworth, transposed direct form II per section
@@ -421,14 +421,7 @@ def _run(b, k0, k1, n_ctrl, n_sub, Tc, dt, log_every,
                 for q in range(nf):
                     for a in range(d):
                         row_u[a] = (gains[KP] * bt[q, a] + gains[KD] * alpha[q, a]) + v0d[a]
-                    s = 0.0
-                    fin = True
-                    for a in range(d):
-                        s += row_u[a] * row_u[a]
-                        fin = fin and np.isfinite(row_u[a])
-                    scale, zero = _saturation(s, fin, amax)
-                    for a in range(d):
-                        row_u[a] = 0.0 if zero else row_u[a] * scale
+                    _saturate_row(row_u, d, amax)
                     for a in range(d):
                         u[b, q, a] = row_u[a]
             for gi in range(G):      # peak |u| per group: a NaN or inf row makes it inf

@@ -19,7 +19,7 @@ from ..core.motion import LeaderVelocity
 from ..core.plants import (DoubleIntegrator, PaperF, PaperPlant, ParameterPerturbationF, SinusoidDisturbance,
                            StepDisturbance, cos_plus_identity, identity, no_disturbance)
 from ..formation import Formation, bearing_error, bearings
-from ..offline.simulator import SimResult, _group_layout, _steps
+from ..offline.simulator import SimResult, _group_layout, run_layout
 from . import kernels as K
 from .inputs import NoisyBearings, RandomDisturbance
 
@@ -114,16 +114,9 @@ def simulate(formation: Formation, plant, controller, edges, leader_velocity: Le
             noise_kind, noise_key, noise_sigma = K.NOISE_HASH, nz.key, float(nz.sigma)
     if not isinstance(leader_velocity, LeaderVelocity):
         raise ValueError(f"offboard.batch.simulate: leader_velocity must be a LeaderVelocity, got {leader_velocity!r}")
-    Tc = dt if control_period is None else control_period
-    n_ctrl = _steps(duration, Tc, "duration")
-    n_sub = _steps(Tc, dt, "control_period")
-    log_every = max(1, int(round(log_interval / Tc)))
-    p_all0 = np.array(positions0, float)
-    if p_all0.ndim == 2:
-        p_all0 = p_all0[None]
+    Tc, n_ctrl, n_sub, log_every, p_all0, fidx, lidx = run_layout(positions0, edges, duration, dt, control_period,
+                                                                  log_interval)
     B, n, d = p_all0.shape
-    fidx = np.asarray(edges.agent_idx, np.int64)
-    lidx = np.setdiff1d(np.arange(n), fidx).astype(np.int64)
     nf, M = fidx.size, edges.m
     pf = np.ascontiguousarray(p_all0[:, fidx])
     vf = np.zeros_like(pf) if follower_velocities0 is None else np.ascontiguousarray(

@@ -53,6 +53,23 @@ def _steps(total: float, step: float, what: str) -> int:
     return k
 
 
+def run_layout(positions0, edges, duration: float, dt: float, control_period: float | None,
+               log_interval: float):
+    """The step counts and agent layout of a run (shared with offboard.batch): control period Tc,
+    control steps, RK4 substeps per control step, log stride, positions (B, n, d) and the follower
+    and leader indices (int64)."""
+    Tc = dt if control_period is None else control_period
+    n_ctrl = _steps(duration, Tc, "duration")
+    n_sub = _steps(Tc, dt, "control_period")
+    log_every = max(1, int(round(log_interval / Tc)))
+    p_all0 = np.array(positions0, float)
+    if p_all0.ndim == 2:
+        p_all0 = p_all0[None]
+    fidx = np.asarray(edges.agent_idx, np.int64)
+    lidx = np.setdiff1d(np.arange(p_all0.shape[1]), fidx).astype(np.int64)
+    return Tc, n_ctrl, n_sub, log_every, p_all0, fidx, lidx
+
+
 def _rk4(plant: Plant, t: float, h: float, p, v, u):
     a1 = plant.acceleration(t, p, v, u)
     p2, v2 = p + 0.5 * h * v, v + 0.5 * h * a1
@@ -140,16 +157,9 @@ def simulate(formation: Formation, plant: Plant, controller, edges, leader_veloc
     exact = alphadot == "exact" and hasattr(controller, "virtual_velocity")
     if integrator not in ("rk4", "solve_ivp"):
         raise ValueError(f"integrator must be 'rk4' or 'solve_ivp', got {integrator!r}")
-    Tc = dt if control_period is None else control_period
-    n_ctrl = _steps(duration, Tc, "duration")
-    n_sub = _steps(Tc, dt, "control_period")
-    log_every = max(1, int(round(log_interval / Tc)))
-    p_all0 = np.array(positions0, float)
-    if p_all0.ndim == 2:
-        p_all0 = p_all0[None]
+    Tc, n_ctrl, n_sub, log_every, p_all0, fidx, lidx = run_layout(positions0, edges, duration, dt, control_period,
+                                                                  log_interval)
     B, n, d = p_all0.shape
-    fidx = np.asarray(edges.agent_idx, int)
-    lidx = np.setdiff1d(np.arange(n), fidx)
     pl0 = p_all0[:, lidx]
     pf = p_all0[:, fidx].copy()
     vf = np.zeros_like(pf) if follower_velocities0 is None else np.broadcast_to(
