@@ -64,43 +64,24 @@ def _number(x, what: str = "a number") -> float:
     return float(x)
 
 
-def _nonneg(x):
-    v = _number(x)
-    if v < 0:
-        raise _Bad(f"must be >= 0, got {x!r}")
-    return v
+def _checked(ok, what: str, nullable: bool = False):
+    """A value check: a finite number for which ``ok`` holds (or None when ``nullable``), else
+    _Bad("must be <what>, got ...")."""
+    def check(x):
+        if nullable and x is None:
+            return None
+        v = _number(x)
+        if not ok(v):
+            raise _Bad(f"must be {what}, got {x!r}")
+        return v
+    return check
 
 
-def _positive(x):
-    v = _number(x)
-    if v <= 0:
-        raise _Bad(f"must be > 0, got {x!r}")
-    return v
-
-
-def _positive_or_none(x):
-    if x is None:
-        return None
-    v = _number(x)
-    if v <= 0:
-        raise _Bad(f"must be > 0 or null, got {x!r}")
-    return v
-
-
-def _dropout(x):
-    v = _number(x)
-    if not 0 <= v < 1:
-        raise _Bad(f"must be in [0, 1), got {x!r}")
-    return v
-
-
-def _fov(x):
-    if x is None:
-        return None
-    v = _number(x)
-    if not 0 < v <= 180:
-        raise _Bad(f"must be in (0, 180] or null (no limit), got {x!r}")
-    return v
+_nonneg = _checked(lambda v: v >= 0, ">= 0")
+_positive = _checked(lambda v: v > 0, "> 0")
+_positive_or_none = _checked(lambda v: v > 0, "> 0 or null", nullable=True)
+_dropout = _checked(lambda v: 0 <= v < 1, "in [0, 1)")
+_fov = _checked(lambda v: 0 < v <= 180, "in (0, 180] or null (no limit)", nullable=True)
 
 
 def _disturbance(x):
