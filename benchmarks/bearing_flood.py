@@ -43,6 +43,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._common import rss_mb, run_dumping, stop_daemons  # noqa: E402
+
 SQUARE = ROOT / "configs" / "drones" / "px4-sitl" / "square.yaml"
 CAMERA_HZ = 30.0
 FOLLOWER = 2  # index k of the flooded follower (agent 3 of the square)
@@ -197,14 +199,6 @@ def run_sender(host: str, port: int, n: int, rate: float, observer: int, neighbo
 
 # ----------------------------------------------------------------------------- the flight
 
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
 def motion(samples: np.ndarray) -> dict:
     """samples (m, 3) truth positions at 10 Hz: spread about the median position."""
     med = np.median(samples, axis=0)
@@ -253,7 +247,7 @@ async def run_daemon(doc_path: str, stats_path: str, start_at: float, duration: 
     d = FeedDaemon(config_from_dict(json.loads(Path(doc_path).read_text())), start_at=start_at, duration=duration,
                    stop=stop)
 
-    def dump():
+    def snapshot() -> dict:
         src = d.source
         st = {"t": time.time(), "cpu_s": time.process_time(), "rss_mb": rss_mb(),
               "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "mode": d.sup.mode.value,
@@ -263,21 +257,9 @@ async def run_daemon(doc_path: str, stats_path: str, start_at: float, duration: 
         if src is not None:
             st.update(stats=dict(src.stats), rejected_frames=dict(src.rejected_frames),
                       rejected_bearings=dict(src.rejected_bearings), lanes=[list(p) for p in src._lanes])
-        tmp = Path(stats_path + ".tmp")
-        tmp.write_text(json.dumps(st))
-        os.replace(tmp, stats_path)
+        return st
 
-    async def dumper():
-        while True:
-            dump()
-            await asyncio.sleep(0.25)
-
-    task = asyncio.create_task(dumper())
-    result = await d.run()
-    task.cancel()
-    dump()
-    print(json.dumps(result, default=str))
-    return int(result.get("exit_code", 1) or 0)
+    return await run_dumping(d, snapshot, stats_path)
 
 
 async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str | None = None,
@@ -400,17 +382,7 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
             out["camera_sender"] = list(sim.links[FOLLOWER][0].transport.get_extra_info("sockname")) \
                 if hasattr(sim, "links") else None
         finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.send_signal(2)  # SIGINT: the daemon's on-stop action, summary line
-            t_end = time.time() + 30.0  # the simulator must keep running while they stop (same loop)
-            while any(p.poll() is None for p in procs) and time.time() < t_end:
-                await asyncio.sleep(0.1)
-            for p in procs:
-                if p.poll() is None:
-                    p.kill()
-                    p.wait()
-            errs = [p.stderr.read()[-2000:] for p in procs]
+            errs = await stop_daemons(procs)
     out["exit_codes"] = [p.returncode for p in procs]
     if any(out["exit_codes"]):
         out["stderr"] = errs

@@ -18,9 +18,13 @@ import asyncio
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks._common import demo_swarm  # noqa: E402
 
 RUN_COMMAND = "import runpy; {pre}runpy.run_module('offboard.cli', run_name='__main__', alter_sys=True)"
 
@@ -34,28 +38,12 @@ def import_cpu_s(preload: list[str], repeats: int = 3) -> float:
 
 
 async def startup(formation: str, stagger: float, preload: list[str], timeout: float) -> list[dict]:
-    from offboard.demo import cli as demo_cli
     from offboard.demo.processes import Swarm, proc_cpu_seconds
-    from offboard.demo.setup import (build_world, choose_port_offset, config_extra, leader_start_positions,
-                                     load_formation_file, reference_document, resolve_formation,
-                                     write_swarm_configs, PROFILE_REFERENCE)
     from offboard.core.ports import PortPlan
     from sim_bridge.server import SimBridge
 
-    ap = argparse.ArgumentParser()
-    demo_cli.add_arguments(ap)
-    args = ap.parse_args(["--formation", formation])
-    fpath = resolve_formation(args.formation)
-    f = load_formation_file(fpath)
-    f_ned = f.embed_3d().to_frame("ned")
-    offset = choose_port_offset(None, f_ned.n)
-    world, targets = build_world(f, f_ned, args)
-    out = Path(tempfile.mkdtemp(prefix="daemon_startup_"))
-    cfgs = write_swarm_configs(out / "configs", fpath, port_offset=offset, law=args.law, setpoint=args.setpoint,
-                               reference=reference_document(PROFILE_REFERENCE[args.profile]),
-                               start_positions=leader_start_positions(f_ned, world, targets),
-                               log_dir=str(out / "logs"), extra=config_extra(args))
-    by_id = {int(p.stem.removeprefix("drone")): p for p in cfgs}
+    s = demo_swarm(formation, "daemon_startup_")
+    args, f, f_ned, offset, world, out, by_id = s.args, s.f, s.f_ned, s.offset, s.world, s.out, s.by_id
     pre = "".join(f"import {m}; " for m in preload)
     command = [sys.executable, "-c", RUN_COMMAND.format(pre=pre), "run"]
     sim = SimBridge(f, world, PortPlan(offset), speed=1.0, seed=args.seed)

@@ -40,7 +40,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.bearing_flood import PHYSICS_HZ, RATE_HZ, SQUARE, _Stats, rss_mb  # noqa: E402
+from benchmarks._common import proc_rss_mb, rss_mb, run_dumping, stop_daemons  # noqa: E402
+from benchmarks.bearing_flood import PHYSICS_HZ, RATE_HZ, SQUARE, _Stats  # noqa: E402
 
 FOLLOWER = 2  # index k of the fuzzed follower (agent 3, sysid 3)
 FOREIGN = 200
@@ -190,17 +191,6 @@ def run_sender(spec: dict) -> dict:
 
 # ----------------------------------------------------------------------------- the flight
 
-def proc_rss_mb(pid: int) -> float:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
-
-
 async def run_daemon(doc_path: str, stats_path: str, start_at: float, duration: float) -> int:
     """One daemon in this process; its link's counters, remote and peers dumped every 0.25 s."""
     import signal
@@ -213,7 +203,7 @@ async def run_daemon(doc_path: str, stats_path: str, start_at: float, duration: 
     d = Daemon(config_from_dict(json.loads(Path(doc_path).read_text())), start_at=start_at, duration=duration,
                stop=stop)
 
-    def dump():
+    def snapshot() -> dict:
         link = getattr(d.vehicle, "link", None)
         st = {"t": time.time(), "rss_mb": rss_mb(), "mode": d.sup.mode.value, "id": d.id,
               "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
@@ -221,21 +211,9 @@ async def run_daemon(doc_path: str, stats_path: str, start_at: float, duration: 
             st.update(stats=link.stats, remote=list(link.remote) if link.remote else None,
                       peers={str(k): list(v) for k, v in link.peers.items()},
                       local=list(link.local_address or ()), autopilots=sorted(link.autopilots))
-        tmp = Path(stats_path + ".tmp")
-        tmp.write_text(json.dumps(st))
-        os.replace(tmp, stats_path)
+        return st
 
-    async def dumper():
-        while True:
-            dump()
-            await asyncio.sleep(0.25)
-
-    task = asyncio.create_task(dumper())
-    result = await d.run()
-    task.cancel()
-    dump()
-    print(json.dumps(result, default=str))
-    return int(result.get("exit_code", 1) or 0)
+    return await run_dumping(d, snapshot, stats_path)
 
 
 async def fly(n: int, rate: float, settle: float, seed: int = 1, log_dir: str | None = None, progress=print) -> dict:
@@ -334,17 +312,7 @@ async def fly(n: int, rate: float, settle: float, seed: int = 1, log_dir: str | 
             out["armed_after"] = [bool(sim.armed(k)) for k in range(sim.n)]
             out["sim_alive"] = sim._task is not None and not sim._task.done()
         finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.send_signal(2)
-            t_end = time.time() + 30.0
-            while any(p.poll() is None for p in procs) and time.time() < t_end:
-                await asyncio.sleep(0.1)
-            for p in procs:
-                if p.poll() is None:
-                    p.kill()
-                    p.wait()
-            errs = [p.stderr.read()[-2000:] for p in procs]
+            errs = await stop_daemons(procs)
     out["exit_codes"] = [p.returncode for p in procs]
     if any(out["exit_codes"]):
         out["stderr"] = errs
