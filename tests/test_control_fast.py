@@ -3,6 +3,7 @@ equal to 1e-9 over long scripted sequences (jittered dt, random masks, garbage b
 inf ages, NaN velocities, resets, holds, saturation), one compiled signature for daemon inputs,
 and the numpy classes' errors."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ CASES = [
     ("ndo_px4", {"kw": 0.0, "use_observer": False, "max_speed": None, "observer_arg_limit": None}),
     ("ndo_backstepping", {}),
     ("ndo_backstepping", {"observer_input": "filtered", "observer_hold": "zoh", "filter_order": 3}),
-    ("ndo_backstepping", {"max_speed": None, "max_accel": None, "observer_arg_limit": None}),
+    ("ndo_backstepping", {"max_speed": None, "max_accel": None}),
     ("bearing_pd", {}),
     ("bearing_pd", {"max_accel": None}),
     ("bearing_plain", {}),
@@ -49,7 +50,10 @@ def daemon_gains(law: str, extra: dict) -> dict:
 
 
 def cube_edges(agent: int) -> EdgeSet:
-    return EdgeSet.for_agents(load_formation(CUBE).embed_3d().to_frame("ned"), [agent])
+    """A cube follower's edges; agent -8: follower 8 with every neighbour marked a leader (the cube has
+    no follower with two leader neighbours, which the ndo_px4 drift estimate needs)."""
+    edges = EdgeSet.for_agents(load_formation(CUBE).embed_3d().to_frame("ned"), [abs(agent)])
+    return replace(edges, to_leader=np.ones(edges.m, bool)) if agent < 0 else edges
 
 
 def script(edges: EdgeSet, n: int, seed: int):
@@ -59,15 +63,17 @@ def script(edges: EdgeSet, n: int, seed: int):
     valid = np.ones(m, bool)
     v = np.zeros(3)
     far = 1.0
+    bias = np.zeros((m, 3))
     for k in range(n):
         if k % 250 == 120:
             yield "reset", (None if k % 500 == 120 else np.array([v]),)
         if k % 300 == 50:
-            far = rng.choice([0.05, 1.0, 4.0])  # near the formation (integration on) or far (saturation)
+            far = rng.choice([0.02, 1.0, 4.0])  # near the formation (integration on) or far (saturation)
+            bias = rng.normal(scale=0.1, size=(m, 3))
         hold = 400 <= k % 700 < 440  # a bearing hold: nothing valid for a while, then a restart
         flip = rng.random(m) < 0.08
         valid = np.where(flip, ~valid, valid)
-        g = edges.g_star + far * rng.normal(size=(m, 3)) * np.array([1.0, 1.0, 0.5])
+        g = edges.g_star + bias + far * rng.normal(size=(m, 3)) * np.array([1.0, 1.0, 0.5])
         g = g / np.linalg.norm(g, axis=1, keepdims=True)
         bad = rng.random(m)
         g[bad < 0.02] = np.nan
@@ -86,34 +92,39 @@ def script(edges: EdgeSet, n: int, seed: int):
                        age if k % 89 else None)
 
 
-@pytest.mark.parametrize("law,extra", CASES)
-@pytest.mark.parametrize("agent", [5, 8])
+@pytest.mark.parametrize("law,extra,agent", [c + (8,) for c in CASES] + [
+    ("ndo_px4", {}, 5), ("ndo_backstepping", {}, 5), ("ndo_px4", {}, -8), ("ndo_px4", {"mode": "acceleration"}, -8)])
 def test_fast_equals_numpy(law, extra, agent):
     edges = cube_edges(agent)
     gains = daemon_gains(law, extra)
     ref = make_controller(law, edges, gains)
     fast = make_fast_controller(law, edges, gains)
     assert type(fast) is FAST_LAWS[law][0]
-    saturated = 0
-    steps = 0
-    for kind, args in script(edges, 2100, seed=agent):
+    got = {name: ([], []) for name in ["returned"] + OUTPUTS[law]}
+    for kind, args in script(edges, 2100, seed=abs(agent)):
         if kind == "reset":
             ref.reset(*args)
             fast.reset(*args)
             continue
         dt, g, valid, v, v0, v0_dot, age = args
-        u_ref = ref.step(dt, g, valid, v, v0, v0_dot, age=age)
-        u_fast = fast.step(dt, g, valid, v, v0, v0_dot, age=age)
-        np.testing.assert_allclose(u_fast, u_ref, rtol=0, atol=1e-9, err_msg=f"{law} step {steps}: u")
+        got["returned"][0].append(fast.step(dt, g, valid, v, v0, v0_dot, age=age).copy())
+        got["returned"][1].append(ref.step(dt, g, valid, v, v0, v0_dot, age=age).copy())
         for name in OUTPUTS[law]:
-            a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(ref, name))
-            assert a.shape == b.shape, (law, name)
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9, err_msg=f"{law} step {steps}: {name}")
-        saturated += bool(np.any(ref.saturated))
-        steps += 1
-    assert steps == 2100
+            got[name][0].append(np.array(getattr(fast, name)))
+            got[name][1].append(np.array(getattr(ref, name)))
+    for name, (a, b) in got.items():
+        a, b = np.array(a, float), np.array(b, float)
+        assert a.shape == b.shape == (2100,) + b.shape[1:], name
+        bad = ~np.isclose(a, b, rtol=0, atol=1e-9, equal_nan=True)
+        assert not bad.any(), f"{law} {name}: first differs at step {np.argwhere(bad)[0][0]}, max |diff| {np.nanmax(np.abs(a - b)):.3g}"
+    sat = np.array(got["saturated"][1]).any(axis=-1)
     if gains.get("max_accel") is not None:
-        assert 0 < saturated < steps  # the limit was reached, and not always
+        assert 0 < sat.sum() < sat.size  # the limit was reached, and not always
+    if law == "ndo_px4":  # the integral was active, and saturated at times
+        d_hat = np.linalg.norm(np.array(got["d_hat"][1])[:, 0], axis=-1)
+        assert d_hat.max() > 0.03
+        w_hat = np.linalg.norm(np.array(got["w_hat"][1])[:, 0], axis=-1)
+        assert (agent < 0) == (w_hat.max() > 0.1)  # the drift estimate ran where two leaders are seen
 
 
 @pytest.mark.parametrize("law", list(FAST_LAWS))

@@ -10,6 +10,13 @@ compiles. ``warm()`` does that for every law once (e.g. in a parent before it sp
 
 from __future__ import annotations
 
+import fcntl
+import os
+import sys
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
 import numpy as np
 
 from ..batch import kernels as K
@@ -47,7 +54,7 @@ class _Fast(_Base):
             raise ValueError(f"{type(self).__name__}: no batch axes (got batch_shape {tuple(batch_shape)}); "
                              f"use {self.reference.__name__}")
         super().__init__(edges, gains, ())
-        self._obs = np.ascontiguousarray(edges.observer, np.int64)
+        self._obs = np.array(edges.observer, np.int64)
         self._gs = np.array(edges.g_star, float)
         self._eshape = (edges.m, edges.dim)
         self._no_valid = np.ones(edges.m, bool)
@@ -304,6 +311,32 @@ FAST_LAWS = {
     "bearing_pd": (FastBearingPD, PDGains),
     "bearing_plain": (FastBearingPlain, PlainGains),
 }
+KERNELS = {"ndo_px4": FK.px4_step, "ndo_backstepping": FK.backstepping_step, "bearing_pd": FK.pd_step,
+           "bearing_plain": FK.plain_step}
+
+
+def kernel_cached(law: str) -> bool:
+    """Whether numba's cache holds ``law``'s kernel for its current source (numba internals; False
+    when unsure)."""
+    try:
+        return bool(KERNELS[law]._cache._cache_file._load_index())
+    except Exception:
+        return False
+
+
+@contextmanager
+def _compile_lock(law: str):
+    """On a cold cache, one process compiles while the others wait (no CPU) and then load its
+    result: daemons started together pay one compile, not one each."""
+    if kernel_cached(law):
+        yield
+        return
+    with open(Path(tempfile.gettempdir()) / f"offboard-numba-{os.getuid()}.lock", "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _exercise(ctrl) -> None:
@@ -326,7 +359,8 @@ def make_fast_controller(law: str, edges: EdgeSet, gains_dict: dict | None = Non
         return make_controller(law, edges, gains_dict, batch_shape)
     cls, gains_cls = FAST_LAWS[law]
     ctrl = cls(edges, gains_from_dict(gains_cls, dict(gains_dict or {}), law))
-    _exercise(ctrl)
+    with _compile_lock(law):
+        _exercise(ctrl)
     return ctrl
 
 
@@ -336,3 +370,7 @@ def warm(laws=tuple(FAST_LAWS), m: int = 3) -> None:
     edges = EdgeSet(np.zeros(1, int), np.zeros(m, int), np.arange(1, m + 1), np.tile([1.0, 0.0, 0.0], (m, 1)))
     for law in laws:
         make_fast_controller(law, edges)
+
+
+if __name__ == "__main__":  # python -m offboard.control.fast [LAW ...]: fill numba's cache (CI, install)
+    warm(sys.argv[1:] or tuple(FAST_LAWS))
