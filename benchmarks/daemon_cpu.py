@@ -4,11 +4,11 @@ setpoint-out latency histogram, flying N daemons against the built-in simulator.
 The demo's set-up (formation, drone configs, simulator in this process on free ports, the daemon
 command line ``python -m offboard.cli run CONFIG --start-at T --duration D``). Each daemon is run
 with ``OFFBOARD_PERF_OUT`` set: it measures, itself, its CPU (os.times) from its first FLYING tick
-to its last, and the time from each bearing frame's arrival (its dequeue in the bearing task) to
-the setpoint that acted on it leaving ``sendto`` (a preallocated ring; nothing is measured when the
+to its last, and the time from each bearing frame's arrival (the kernel's receive stamp of its
+datagram, SO_TIMESTAMPNS) to the setpoint that acted on it leaving ``sendto`` (a preallocated ring; nothing is measured when the
 variable is unset). ``--set KEY=VALUE`` adds a drone-config override (e.g. control.trigger=frame).
 
-    python benchmarks/daemon_cpu.py [--formation cube] [--duration 40] [--set control.trigger=frame]
+    python benchmarks/daemon_cpu.py [--formation cube] [--duration 40] [--set control.trigger=frame] [--profile 3]
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ def _set(extra: dict, key: str, value: str) -> None:
     d[last] = yaml.safe_load(value)
 
 
-async def fly(formation: str, duration: float, overrides: list[str]) -> tuple[list[dict], list[dict]]:
+async def fly(formation: str, duration: float, overrides: list[str], profile: int | None = None,
+              prof_path: Path | None = None) -> tuple[list[dict], list[dict]]:
     from offboard.demo import cli as demo_cli
     from offboard.demo.processes import Swarm, proc_cpu_seconds
     from offboard.demo.setup import (build_world, choose_port_offset, config_extra, leader_start_positions,
@@ -77,6 +78,8 @@ async def fly(formation: str, duration: float, overrides: list[str]) -> tuple[li
             env = {**os.environ, "OFFBOARD_PERF_OUT": str(perf_paths[a])}
             argv = [sys.executable, "-m", "offboard.cli", "run", str(by_id[a]), "--start-at", f"{start_at:.3f}",
                     "--duration", f"{duration:g}"]
+            if a == profile:  # this one under cProfile (its own CPU figures are then ~1.5x)
+                argv[1:1] = ["-m", "cProfile", "-o", str(prof_path)]
             children[a] = await swarm.start(f"daemon{a}", argv, out / "daemons", env=env)
         # an outside view as well: /proc CPU between 5 s into the flight and 2 s before its end
         await asyncio.sleep(max(start_at + 5.0 - time.time(), 0))
@@ -104,22 +107,28 @@ def main() -> int:
     ap.add_argument("--formation", default="cube")
     ap.add_argument("--duration", type=float, default=40.0, help="mission seconds flown (FLYING)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="drone-config override")
+    ap.add_argument("--profile", type=int, metavar="ID", help="run daemon ID under cProfile and print its top functions")
     a = ap.parse_args()
+    prof_path = Path(tempfile.mkdtemp(prefix="daemon_prof_")) / f"daemon{a.profile}.prof" if a.profile else None
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} (1 min) at start; "
           f"formation {a.formation}, {a.duration:g} s flown, overrides {a.set or 'none'}")
-    rows, (end,) = asyncio.run(fly(a.formation, a.duration, a.set))
+    rows, (end,) = asyncio.run(fly(a.formation, a.duration, a.set, a.profile, prof_path))
+    print("latency: from the bearing datagram's kernel arrival stamp to sendto of the setpoint that used it; "
+          "'own p50/p99': from its dequeue in the daemon's bearing task (the process's own part, without the "
+          "wait to be scheduled)")
     print(f"{'daemon':>7} {'role':>8} {'CPU % (self)':>12} {'CPU % (/proc)':>13} {'ticks/s':>7} "
-          f"{'lat p50':>7} {'p90':>6} {'p99':>6} {'max ms':>6} {'bearing err':>11}")
+          f"{'lat p50':>7} {'p90':>6} {'p99':>6} {'max ms':>6} {'own p50':>7} {'p99':>6} {'bearing err':>11}")
     all_lat = []
     for r in rows:
         p = r["perf"]
         wall = p.get("flying_wall_s") or float("nan")
-        lat = p.get("latency_ms", {})
+        lat, own = p.get("latency_ms", {}), p.get("latency_in_process_ms", {})
         fmt = lambda x, w=6: f"{x:>{w}.2f}" if isinstance(x, (int, float)) and x == x else f"{'-':>{w}}"  # noqa: E731
         print(f"{r['id']:>7} {str(r['role']):>8} {fmt(100 * p.get('flying_cpu_s', float('nan')) / wall, 12)} "
               f"{fmt(None if r['proc_cpu'] is None else 100 * r['proc_cpu'], 13)} "
               f"{fmt(p.get('ticks', 0) / wall if wall == wall else None, 7)} {fmt(lat.get('p50'), 7)} "
-              f"{fmt(lat.get('p90'))} {fmt(lat.get('p99'))} {fmt(lat.get('max'))} {fmt(r['bearing_error'], 11)}")
+              f"{fmt(lat.get('p90'))} {fmt(lat.get('p99'))} {fmt(lat.get('max'))} {fmt(own.get('p50'), 7)} "
+              f"{fmt(own.get('p99'))} {fmt(r['bearing_error'], 11)}")
         if lat.get("histogram"):
             all_lat.append(np.array(lat["histogram"]))
     if all_lat:
@@ -138,6 +147,11 @@ def main() -> int:
             if r["perf"].get("flying_wall_s")]
     print(f"CPU per daemon in FLYING: mean {np.mean(cpus):.2f} %, max {np.max(cpus):.2f} % of a core "
           f"(target 2 %); load average {end['load']:.2f} at end" if cpus else "no perf figures")
+    if prof_path is not None and prof_path.exists():
+        import pstats
+
+        print(f"daemon {a.profile} under cProfile ({prof_path}), top 30 by own time:")
+        pstats.Stats(str(prof_path)).sort_stats("tottime").print_stats(30)
     return 0 if all(r["returncode"] == 0 for r in rows) else 1
 
 

@@ -24,27 +24,30 @@ PERF_ENV = "OFFBOARD_PERF_OUT"  # set to a path: the daemon writes its Perf figu
 
 
 class Perf:
-    """Bearing-in -> setpoint-out latency in a preallocated ring, and CPU over FLYING; only when
+    """Bearing-in -> setpoint-out latency in a preallocated ring (from the datagram's arrival, and
+    from its dequeue in the bearing task: the process's own part), and CPU over FLYING; only when
     ``OFFBOARD_PERF_OUT`` is set (otherwise ``Daemon.perf`` is None and nothing is measured)."""
 
     def __init__(self, path: str, size: int = 1 << 14):
         self.path = path
-        self.ring = np.zeros(size)
+        self.ring = np.zeros(size)  # arrival (kernel stamp) -> sendto
+        self.ring_in = np.zeros(size)  # dequeue in the bearing task -> sendto (this process's own part)
         self.n = 0
-        self.pending: list[float] = []  # arrival times (time.time()) of frames no setpoint has acted on yet
+        self.pending: list[tuple[float, float]] = []  # (arrival, dequeue) (time.time()) of frames not yet acted on
         self.cpu0 = self.wall0 = None  # at the first FLYING tick
         self.cpu1 = self.wall1 = None  # at the last tick
         self.ticks = 0  # FLYING ticks
 
-    def frame_in(self, t: float) -> None:
+    def frame_in(self, t: float, t_dequeue: float | None = None) -> None:
         if len(self.pending) < 64:
-            self.pending.append(t)
+            self.pending.append((t, t if t_dequeue is None else t_dequeue))
 
     def setpoint_out(self, t: float, flying: bool) -> None:
         if flying:
             self.ticks += 1
-            for t_in in self.pending:
-                self.ring[self.n % self.ring.size] = t - t_in
+            for t_in, t_deq in self.pending:
+                k = self.n % self.ring.size
+                self.ring[k], self.ring_in[k] = t - t_in, t - t_deq
                 self.n += 1
             c = os.times()
             if self.cpu0 is None:
@@ -55,10 +58,13 @@ class Perf:
     def report(self, link=None) -> dict:
         lat = self.ring[: min(self.n, self.ring.size)] * 1e3
         pct = {f"p{q}": float(np.percentile(lat, q)) for q in (50, 90, 99)} if lat.size else {}
+        own = self.ring_in[: min(self.n, self.ring.size)] * 1e3
+        own_pct = {f"p{q}": float(np.percentile(own, q)) for q in (50, 90, 99)} if own.size else {}
         wall = (self.wall1 - self.wall0) if self.wall0 is not None else 0.0
         out = {"latency_ms": {**pct, "max": float(lat.max()) if lat.size else None, "n": int(lat.size),
                               "histogram": np.histogram(lat, bins=[0, 0.25, 0.5, 1, 2, 5, 10, 15, 20, 25, 40, 1e9])[0]
                               .tolist() if lat.size else []},
+               "latency_in_process_ms": {**own_pct, "max": float(own.max()) if own.size else None},
                "flying_wall_s": wall, "flying_cpu_s": (self.cpu1 - self.cpu0) if wall else 0.0, "ticks": self.ticks - 1}
         if link is not None:
             age = getattr(link, "opened", None)

@@ -151,7 +151,7 @@ class Daemon:
         async for frame in source:
             t_in = time.time()
             if self.perf is not None:  # from the datagram's arrival (kernel stamp) where the source has it
-                self.perf.frame_in(getattr(frame, "arrival", None) or t_in)
+                self.perf.frame_in(getattr(frame, "arrival", None) or t_in, t_in)
             rep = self.book.ingest(frame, t_in, self.vehicle.attitude)
             if rep.accepted:
                 self.fresh_frame = True
