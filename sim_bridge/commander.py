@@ -153,6 +153,9 @@ class Commander:
         self.takeoff_alt = 0.0
         self.ignored_setpoints = 0
         self.offboard_losses = 0
+        # in PX4's offboard-loss fallback (a mode fallback: the user still intends OFFBOARD, and PX4
+        # returns to it as soon as setpoints arrive again, unless a mode command or a disarm came between)
+        self.offboard_fallback = False
         self.events: list[tuple[float, str]] = []  # (sim t, what) mode/arming transitions, for tests/logs
         if airborne:
             fleet.arm(k, True)
@@ -223,6 +226,7 @@ class Commander:
         else:
             self.touchdown_t = None
             self.rtl_phase = None
+            self.offboard_fallback = False
             if self.mode in MODES_PREVENTING_ARMING or self.mode == "TAKEOFF":
                 # PX4 resets the user intention to HOLD on disarm in a mode that cannot arm
                 self._set_mode(t, "HOLD", "disarmed")
@@ -256,7 +260,10 @@ class Commander:
             self.stream_start_t = t
         self.last_sp_t = t
         self.last_setpoint = sp
-        if apply and self.mode == "OFFBOARD" and self.armed:
+        if self.offboard_fallback and self.armed:
+            self.offboard_fallback = False
+            self._set_mode(t, "OFFBOARD", "offboard signal regained")  # applies sp
+        elif apply and self.mode == "OFFBOARD" and self.armed:
             self._apply(self.k, sp)
         self._reschedule(t)
 
@@ -279,6 +286,8 @@ class Commander:
                 return self._cmd_arm(t, p)
             if cmd == MAV_CMD_DO_SET_MODE:
                 return self._cmd_set_mode(t, p)
+            if cmd in (MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_LAND, MAV_CMD_NAV_RETURN_TO_LAUNCH):
+                self.offboard_fallback = False  # the user took over
             if cmd == MAV_CMD_NAV_TAKEOFF:
                 alt = p[6]
                 self.takeoff_alt = (alt - self._home_amsl) if math.isfinite(alt) and alt != 0 else 0.0
@@ -322,6 +331,8 @@ class Commander:
             name = "HOLD"  # AUTO without sub mode: PX4 picks LOITER
         if name is None:
             return TEMPORARILY_REJECTED  # a mode this simulator does not fly (manual, mission, ...)
+        if name != "OFFBOARD":
+            self.offboard_fallback = False  # the user took over
         if name == "OFFBOARD" and self.armed and not self.stream_alive(t):
             # PX4 quirk: ACKed ACCEPTED, but the vehicle stays in its old mode
             log.info("vehicle %d: OFFBOARD requested without setpoint stream: staying in %s", self.k + 1, self.mode)
@@ -365,6 +376,7 @@ class Commander:
         act = int(self.params["COM_OBL_RC_ACT"])
         log.warning("vehicle %d: offboard setpoints lost at t=%.3f (last %.3f), COM_OBL_RC_ACT=%d",
                     self.k + 1, t, self.last_sp_t, act)
+        self.offboard_fallback = True  # ended by setpoints again, a mode command or a disarm (6, 7 below)
         if self.fleet.landed[self.k]:  # still on the ground: no RTL/LAND flight, stay (pre-flight disarm follows)
             self._set_mode(t, "HOLD", "offboard lost on the ground")
         elif act in (0, 1, 2, 3):  # position/altitude/manual need RC; without RC PX4 falls back to Return
