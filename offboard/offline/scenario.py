@@ -26,23 +26,98 @@ paper: {...}                             # the paper's published numbers for thi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 
-from ..formation import Formation, FormationError
-from ..formation_file import load_formation
-from offboard.configfile import ConfigError, LocatedYaml
+from ..configfile import ConfigError, LocatedYaml, build, show, spec
 from ..core.motion import LeaderVelocity
 from ..core.plants import Plant, build_plant
+from ..formation import Formation, FormationError
+from ..formation_file import load_formation
 
 LAWS = ("ndo_backstepping", "bearing_pd")
-TOP_KEYS = {"name", "description", "figure", "formation", "leaders", "followers", "plant", "laws",
-            "sim", "metrics", "paper", "interpretation"}
-SIM_KEYS = {"dt", "control_period", "duration", "log_interval", "integrator", "alphadot"}
-ALPHADOTS = ("differentiated", "exact")
-INTEGRATORS = ("rk4", "solve_ivp")
+Integrator = Literal["rk4", "solve_ivp"]
+Alphadot = Literal["differentiated", "exact"]  # exact: the analytic alpha-dot from true states
+
+
+# ---------------------------------------------------------------- the file, as written
+# (offboard.configfile builds these: unknown and missing fields, types and ranges, file:line: field)
+
+@dataclass(frozen=True)
+class VelocityFile:
+    """``leaders.velocity`` as a mapping: v0 = constant + amplitude sin(2 pi t / period). Vectors
+    (here and below) have the formation's dimension: ``_vector`` checks them, element by element."""
+    constant: Any = None  # default: zero
+    amplitude: Any = None
+    period: float | None = spec(None, gt=0, doc="s; needed with an amplitude")
+
+
+@dataclass(frozen=True)
+class LeadersFile:
+    positions: Any = None  # {id: [x, ...]}; default: the formation's leader_positions
+    velocity: Any = None   # static | VelocityFile
+
+
+@dataclass(frozen=True)
+class RandomStartsFile:
+    seed: int
+    low: Any = spec()
+    high: Any = spec()
+    min_separation: float = spec(1.0, gt=0)
+
+
+@dataclass(frozen=True)
+class RandomPositionsFile:
+    random: RandomStartsFile
+
+
+@dataclass(frozen=True)
+class FollowersFile:
+    positions: Any = spec(doc="{id: [x, ...]} or {random: RandomStartsFile}")
+    velocities: Any = "zero"  # zero | {id: [vx, ...]}
+
+
+@dataclass(frozen=True)
+class LawsFile:
+    """Law name -> gains (offboard.control.make_controller); file order is kept."""
+    ndo_backstepping: dict | None = None
+    bearing_pd: dict | None = None
+
+
+@dataclass(frozen=True)
+class SimFile:
+    dt: float = spec(gt=0)
+    duration: float = spec(gt=0)
+    control_period: float | None = spec(None, gt=0, doc="default: dt")
+    log_interval: float = spec(0.01, gt=0)
+    integrator: Integrator = "rk4"
+    alphadot: Alphadot = "differentiated"
+
+
+@dataclass(frozen=True)
+class MetricsFile:
+    windows: Any = None  # [[start, end], ...]; default: [[0, duration]]
+    threshold: float = spec(0.01, gt=0)
+
+
+@dataclass(frozen=True)
+class ScenarioFile:
+    formation: str = spec(doc="path to a formation file, relative to this file")
+    followers: FollowersFile = spec()
+    plant: Any = spec(doc="offboard.core.plants.build_plant")
+    laws: LawsFile = spec()
+    sim: SimFile = spec()
+    name: str | None = None  # default: the file's stem
+    description: Any = ""
+    figure: int | None = None
+    leaders: LeadersFile = field(default_factory=LeadersFile)
+    metrics: MetricsFile = field(default_factory=MetricsFile)
+    paper: Any = None  # free form
+    interpretation: Any = None  # free form
 
 
 @dataclass(frozen=True)
@@ -73,40 +148,27 @@ class Scenario:
         return replace(self, **changes)
 
 
-def _num(y: LocatedYaml, fld: str, x, *, positive=False) -> float:
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x):
-        raise y.error(fld, f"must be a finite number, got {x!r}")
-    if positive and not x > 0:
-        raise y.error(fld, f"must be > 0, got {x!r}")
-    return float(x)
+def _vector(y: LocatedYaml, fld: str, x, d: int) -> np.ndarray:
+    """``x`` as ``d`` finite numbers (the formation's dimension); the error names ``fld`` or ``fld[k]``."""
+    if not (isinstance(x, (list, tuple)) and len(x) == d):
+        raise y.error(fld, f"must be a list of {d} numbers, got {show(x)}")
+    for k, v in enumerate(x):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise y.error(f"{fld}[{k}]", f"must be a finite number, got {show(v)}")
+    return np.array(x, float)
 
 
-def _vec(y: LocatedYaml, fld: str, x, d: int) -> np.ndarray:
-    if not (isinstance(x, list) and len(x) == d):
-        raise y.error(fld, f"must be a list of {d} numbers, got {x!r}")
-    return np.array([_num(y, f"{fld}[{k}]", v) for k, v in enumerate(x)])
-
-
-def _mapping(y: LocatedYaml, fld: str, x, known: set | None = None) -> dict:
-    if not isinstance(x, dict):
-        raise y.error(fld, f"must be a mapping, got {x!r}")
-    if known is not None:
-        unknown = set(x) - known
-        if unknown:
-            k = sorted(map(str, unknown))[0]
-            raise y.error(f"{fld}.{k}", f"unknown field (known: {', '.join(sorted(known))})")
-    return x
-
-
-def _agent_positions(y, fld, raw, ids, d) -> np.ndarray:
-    raw = _mapping(y, fld, raw)
+def _agent_positions(y: LocatedYaml, fld: str, raw, ids, d: int) -> np.ndarray:
+    """``{id: [x, ...]}`` for exactly the agents ``ids`` -> (len(ids), d) in that order."""
+    if not isinstance(raw, dict):
+        raise y.error(fld, f"must be a mapping {{agent id: [{', '.join('x' * d)}]}}, got {show(raw)}")
     extra = set(raw) - set(ids)
     if extra:
         raise y.error(f"{fld}.{sorted(map(str, extra))[0]}", f"not one of the agents {list(ids)}")
     for a in ids:
         if a not in raw:
             raise y.error(fld, f"missing agent {a}")
-    return np.array([_vec(y, f"{fld}.{a}", raw[a], d) for a in ids])
+    return np.array([_vector(y, f"{fld}.{a}", raw[a], d) for a in ids])
 
 
 def random_positions(rng: np.random.Generator, count: int, low, high, min_separation: float,
@@ -126,149 +188,113 @@ def random_positions(rng: np.random.Generator, count: int, low, high, min_separa
     raise ValueError(f"cannot place {count} points {min_separation} apart in the box {low.tolist()}..{high.tolist()}")
 
 
-def _leader_velocity(y, fld, raw, d) -> LeaderVelocity:
+def _leader_velocity(y: LocatedYaml, fld: str, raw, d: int) -> LeaderVelocity:
     if raw in (None, "static"):
         return LeaderVelocity(tuple([0.0] * d))
-    raw = _mapping(y, fld, raw, {"constant", "amplitude", "period"})
-    c = _vec(y, f"{fld}.constant", raw.get("constant", [0.0] * d), d)
-    a = _vec(y, f"{fld}.amplitude", raw["amplitude"], d) if "amplitude" in raw else None
-    period = _num(y, f"{fld}.period", raw.get("period", 1.0), positive=True)
-    if a is not None and "period" not in raw:
+    if not isinstance(raw, dict):
+        raise y.error(fld, f"must be static or a mapping {{constant, amplitude, period}}, got {show(raw)}")
+    v = build(VelocityFile, raw, y, fld)
+    c = _vector(y, f"{fld}.constant", v.constant if v.constant is not None else [0.0] * d, d)
+    a = None if v.amplitude is None else _vector(y, f"{fld}.amplitude", v.amplitude, d)
+    if a is not None and v.period is None:
         raise y.error(fld, "an amplitude needs a period")
+    period = 1.0 if v.period is None else v.period
     return LeaderVelocity(tuple(c.tolist()), None if a is None else tuple(a.tolist()), period)
+
+
+def _follower_positions(y: LocatedYaml, raw, formation: Formation, pl: np.ndarray) -> np.ndarray:
+    fld, d = "followers.positions", formation.dim
+    if not (isinstance(raw, dict) and "random" in raw):
+        return _agent_positions(y, fld, raw, formation.followers, d)
+    r = build(RandomPositionsFile, raw, y, fld).random
+    low = _vector(y, f"{fld}.random.low", r.low, d)
+    high = _vector(y, f"{fld}.random.high", r.high, d)
+    if np.any(high <= low):
+        raise y.error(f"{fld}.random.high", "must exceed low on every axis")
+    try:
+        return random_positions(np.random.default_rng(r.seed), len(formation.followers), low, high,
+                                r.min_separation, pl)
+    except ValueError as exc:
+        raise y.error(f"{fld}.random", str(exc)) from None
+
+
+def _laws(y: LocatedYaml, raw: dict, laws: LawsFile) -> dict:
+    """Law -> gains dict, in the file's order; each checked against the control package's gains."""
+    out = {law: dict(getattr(laws, law) or {}) for law in raw}
+    if not out:
+        raise y.error("laws", "no control law given")
+    for law, gains in out.items():
+        try:
+            _check_gains(law, gains)
+        except ValueError as exc:
+            raise y.error(f"laws.{law}", str(exc)) from None
+    return out
+
+
+def _windows(y: LocatedYaml, raw, duration: float) -> tuple[tuple[float, float], ...]:
+    raw = [[0, duration]] if raw is None else raw
+    if not isinstance(raw, list) or not raw:
+        raise y.error("metrics.windows", f"must be a list of [start, end] pairs, got {show(raw)}")
+    windows = []
+    for i, w in enumerate(raw):
+        a, b = _vector(y, f"metrics.windows[{i}]", w, 2)
+        if not (0 <= a < b <= duration + 1e-9):
+            raise y.error(f"metrics.windows[{i}]", f"need 0 <= start < end <= duration ({duration}), got {w}")
+        windows.append((float(a), float(b)))
+    return tuple(windows)
 
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; raises ConfigError naming file:line: field."""
     y = LocatedYaml(path)
-    data = y.data
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: must be a YAML mapping (see offboard/offline/scenario.py for the format)")
-    unknown = set(data) - TOP_KEYS
-    if unknown:
-        k = sorted(map(str, unknown))[0]
-        raise y.error(k, f"unknown field (known: {', '.join(sorted(TOP_KEYS))})")
-    for key in ("formation", "followers", "plant", "laws", "sim"):
-        if key not in data:
-            raise y.error(key, "missing (every scenario file states it)")
-    fpath = data["formation"]
-    if not isinstance(fpath, str):
-        raise y.error("formation", f"must be a path to a formation file, got {fpath!r}")
-    full = (Path(path).parent / fpath).resolve()
+    data = y.mapping("formation, followers, plant, laws, sim (see offboard/offline/scenario.py)")
+    f = build(ScenarioFile, data, y)
+    full = (Path(path).parent / f.formation).resolve()
     try:
         formation = load_formation(full)
     except FormationError as exc:
         raise y.error("formation", f"{exc}") from None
     d = formation.dim
-    leader_ids = formation.leaders
-    follower_ids = formation.followers
 
-    leaders = _mapping(y, "leaders", data.get("leaders", {}), {"positions", "velocity"})
-    if "positions" in leaders:
-        pl = _agent_positions(y, "leaders.positions", leaders["positions"], leader_ids, d)
+    if f.leaders.positions is not None:
+        pl = _agent_positions(y, "leaders.positions", f.leaders.positions, formation.leaders, d)
     elif formation.leader_positions is not None:
         pl = formation.leader_positions
     else:
         raise y.error("leaders.positions", f"missing, and {formation.source} gives no leader_positions")
-    v0 = _leader_velocity(y, "leaders.velocity", leaders.get("velocity"), d)
-
-    fol = _mapping(y, "followers", data["followers"], {"positions", "velocities"})
-    if "positions" not in fol:
-        raise y.error("followers.positions", "missing")
-    raw = fol["positions"]
-    if isinstance(raw, dict) and "random" in raw:
-        spec = _mapping(y, "followers.positions.random", raw["random"], {"seed", "low", "high", "min_separation"})
-        _mapping(y, "followers.positions", raw, {"random"})
-        for key in ("seed", "low", "high"):
-            if key not in spec:
-                raise y.error(f"followers.positions.random.{key}", "missing")
-        seed = spec["seed"]
-        if isinstance(seed, bool) or not isinstance(seed, int):
-            raise y.error("followers.positions.random.seed", f"must be an integer, got {seed!r}")
-        low = _vec(y, "followers.positions.random.low", spec["low"], d)
-        high = _vec(y, "followers.positions.random.high", spec["high"], d)
-        if np.any(high <= low):
-            raise y.error("followers.positions.random.high", "must exceed low on every axis")
-        sep = _num(y, "followers.positions.random.min_separation", spec.get("min_separation", 1.0), positive=True)
-        try:
-            pf = random_positions(np.random.default_rng(seed), len(follower_ids), low, high, sep, pl)
-        except ValueError as exc:
-            raise y.error("followers.positions.random", str(exc)) from None
-    else:
-        pf = _agent_positions(y, "followers.positions", raw, follower_ids, d)
+    v0 = _leader_velocity(y, "leaders.velocity", f.leaders.velocity, d)
+    pf = _follower_positions(y, f.followers.positions, formation, pl)
     p0 = np.zeros((formation.n, d))
     p0[formation.leader_idx] = pl
     p0[formation.follower_idx] = pf
-    vel = fol.get("velocities", "zero")
-    vf = np.zeros((len(follower_ids), d)) if vel == "zero" else \
-        _agent_positions(y, "followers.velocities", vel, follower_ids, d)
+    vel = f.followers.velocities
+    vf = np.zeros((len(formation.followers), d)) if vel == "zero" else \
+        _agent_positions(y, "followers.velocities", vel, formation.followers, d)
 
     try:
-        plant = build_plant(data["plant"], lambda fld: y.where(fld))
+        plant = build_plant(f.plant, lambda fld: y.where(fld))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    laws = _laws(y, data["laws"], f.laws)
 
-    laws = _mapping(y, "laws", data["laws"])
-    if not laws:
-        raise y.error("laws", "no control law given")
-    for law, gains in laws.items():
-        if law not in LAWS:
-            raise y.error(f"laws.{law}", f"unknown law (known: {', '.join(LAWS)})")
-        _mapping(y, f"laws.{law}", gains if gains is not None else {})
-        for key, val in (gains or {}).items():
-            if not isinstance(val, (int, float, str)) and val is not None:
-                raise y.error(f"laws.{law}.{key}", f"must be a number, a name or null, got {val!r}")
-        try:
-            _check_gains(law, gains or {})
-        except ValueError as exc:
-            raise y.error(f"laws.{law}", str(exc)) from None
-    laws = {law: dict(gains or {}) for law, gains in laws.items()}
-
-    sim = _mapping(y, "sim", data["sim"], SIM_KEYS)
-    for key in ("dt", "duration"):
-        if key not in sim:
-            raise y.error(f"sim.{key}", "missing")
-    dt = _num(y, "sim.dt", sim["dt"], positive=True)
-    duration = _num(y, "sim.duration", sim["duration"], positive=True)
-    tc = _num(y, "sim.control_period", sim.get("control_period", dt), positive=True)
+    sim = f.sim
+    dt, duration = sim.dt, sim.duration
+    tc = dt if sim.control_period is None else sim.control_period
     k = round(tc / dt)
     if k < 1 or abs(k * dt - tc) > 1e-9 * tc:
         raise y.error("sim.control_period", f"must be a whole multiple of dt = {dt}, got {tc}")
     k = round(duration / tc)
     if abs(k * tc - duration) > 1e-9 * duration:
         raise y.error("sim.duration", f"must be a whole multiple of the control period {tc}, got {duration}")
-    log_interval = _num(y, "sim.log_interval", sim.get("log_interval", 0.01), positive=True)
-    integrator = sim.get("integrator", "rk4")
-    if integrator not in INTEGRATORS:
-        raise y.error("sim.integrator", f"must be one of {', '.join(INTEGRATORS)}, got {integrator!r}")
+    windows = _windows(y, f.metrics.windows, duration)
 
-    alphadot = sim.get("alphadot", "differentiated")
-    if alphadot not in ALPHADOTS:
-        raise y.error("sim.alphadot", f"must be one of {', '.join(ALPHADOTS)}, got {alphadot!r}")
-
-    met = _mapping(y, "metrics", data.get("metrics", {}), {"windows", "threshold"})
-    raw_w = met.get("windows", [[0, duration]])
-    if not isinstance(raw_w, list) or not raw_w:
-        raise y.error("metrics.windows", f"must be a list of [start, end] pairs, got {raw_w!r}")
-    windows = []
-    for i, w in enumerate(raw_w):
-        a, b = _vec(y, f"metrics.windows[{i}]", w, 2)
-        if not (0 <= a < b <= duration + 1e-9):
-            raise y.error(f"metrics.windows[{i}]", f"need 0 <= start < end <= duration ({duration}), got {w}")
-        windows.append((float(a), float(b)))
-    threshold = _num(y, "metrics.threshold", met.get("threshold", 0.01), positive=True)
-
-    figure = data.get("figure")
-    if figure is not None and (isinstance(figure, bool) or not isinstance(figure, int)):
-        raise y.error("figure", f"must be an integer, got {figure!r}")
-    paper = data.get("paper", {}) or {}
-    _mapping(y, "paper", paper)
-    name = data.get("name", Path(path).stem)
-    if not isinstance(name, str):
-        raise y.error("name", f"must be a string, got {name!r}")
-    return Scenario(name, formation, plant, data["plant"], v0, p0, vf, laws, dt, tc, duration,
-                    tuple(windows), log_interval, integrator, threshold, alphadot, figure,
-                    str(data.get("description", "")).strip(), paper, str(path))
+    paper = f.paper or {}
+    if not isinstance(paper, dict):
+        raise y.error("paper", f"must be a mapping, got {show(paper)}")
+    name = Path(path).stem if f.name is None else f.name
+    return Scenario(name, formation, plant, f.plant, v0, p0, vf, laws, dt, tc, duration, windows,
+                    sim.log_interval, sim.integrator, f.metrics.threshold, sim.alphadot, f.figure,
+                    str(f.description).strip(), paper, str(path))
 
 
 def _check_gains(law: str, gains: dict) -> None:
