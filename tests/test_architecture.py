@@ -7,6 +7,9 @@ modules importing the simulator's server really loads.
 - offboard/core (the I/O-free foundation of both sides) imports none of those, nor sim_bridge,
   nor I/O (sockets, asyncio, pymavlink, MAVSDK, processes, YAML), nor opens files.
 - offboard/control (the control laws) imports no I/O.
+- One of each: no Setpoint class outside offboard.core.setpoint (the simulator's physics setpoint
+  is the listed one left), no ENU<->NED matrix or x/y swap outside offboard.core.rotation, no
+  SET_POSITION_TARGET type-mask bits outside offboard.core.setpoint.
 """
 
 from __future__ import annotations
@@ -196,3 +199,73 @@ def test_importing_the_simulator_server_loads_no_controller_link_or_daemon():
     assert "sim_bridge.server" in loaded and "sim_bridge.dispatch" in loaded
     bad = [m for m in loaded if any(under(m, f) for f in CONTROL_SIDE + ("mavsdk",))]
     assert not bad, f"importing sim_bridge.server loads {bad}"
+
+
+# ---------------------------------------------------------------- one of each (issue 10)
+
+ENU_NED = [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]
+# The simulator's physics setpoint (kind codes, the delay line's rows) is the one left: its
+# readers (sim_bridge/estimator.py, the sim_bridge tests, benchmarks/px4_sitl) still use its
+# field names; remove the entry when they move to offboard.core.setpoint.Setpoint.
+SETPOINT_CLASSES_LEFT = {"sim_bridge.dynamics", "sim_bridge.commander"}
+
+
+def _literal(node):
+    try:
+        return ast.literal_eval(node)
+    except (ValueError, TypeError, SyntaxError, MemoryError, RecursionError):
+        return None
+
+
+def _as_floats(v):
+    if isinstance(v, (list, tuple)) and len(v) == 3 and all(isinstance(r, (list, tuple)) and len(r) == 3 for r in v):
+        try:
+            return [[float(x) for x in r] for r in v]
+        except (TypeError, ValueError):
+            return None
+    return None
+
+
+def one_of_each_violations(mods: dict[str, Path] | None = None) -> list[str]:
+    """A Setpoint class outside offboard.core.setpoint; an ENU<->NED matrix literal or the
+    (y, x, -z) index swap outside offboard.core.rotation; SET_POSITION_TARGET type-mask bits
+    (IGNORE_* / IGN_*) defined outside offboard.core.setpoint."""
+    bad = []
+    for name, path in (mods or MODULES).items():
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef) and node.name == "Setpoint" and name != "offboard.core.setpoint" \
+                    and name not in SETPOINT_CLASSES_LEFT:
+                bad.append(f"{where(path, node.lineno)}: {name} defines its own Setpoint (use offboard.core.setpoint)")
+            if name == "offboard.core.rotation":
+                continue
+            if isinstance(node, (ast.List, ast.Tuple)) and _as_floats(_literal(node)) == ENU_NED:
+                bad.append(f"{where(path, node.lineno)}: {name} writes the ENU<->NED matrix (use offboard.core.rotation)")
+            if isinstance(node, ast.Subscript) and isinstance(node.slice, ast.Tuple) and any(
+                    _literal(e) == [1, 0, 2] for e in node.slice.elts if isinstance(e, ast.List)):
+                bad.append(f"{where(path, node.lineno)}: {name} swaps x/y itself (use offboard.core.rotation.enu_to_ned)")
+            if name != "offboard.core.setpoint" and isinstance(node, ast.Assign):
+                for t in node.targets:
+                    names = [t] if isinstance(t, ast.Name) else list(t.elts) if isinstance(t, ast.Tuple) else []
+                    for n in names:
+                        if isinstance(n, ast.Name) and n.id.startswith(("IGNORE_", "IGN_")):
+                            bad.append(f"{where(path, node.lineno)}: {name} defines the type-mask bit {n.id} "
+                                       "(import it from offboard.core.setpoint)")
+    return bad
+
+
+def test_one_setpoint_type_one_enu_ned_one_set_of_mask_bits():
+    bad = one_of_each_violations()
+    assert not bad, "\n".join(bad)
+
+
+def test_the_one_of_each_scan_catches_copies(tmp_path):
+    p = tmp_path / "copy.py"
+    p.write_text("import numpy as np\nM = np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1]])\n"
+                 "def f(v):\n    return v[..., [1, 0, 2]] * np.array([1.0, 1.0, -1.0])\n"
+                 "IGN_POS, IGN_VEL = 7, 56\n\nclass Setpoint:\n    pass\n")
+    bad = [b.split(": ", 1)[1] for b in one_of_each_violations({"sim_bridge.copy": p})]
+    assert sorted(b.split(" (")[0] for b in bad) == [
+        "sim_bridge.copy defines its own Setpoint", "sim_bridge.copy defines the type-mask bit IGN_POS",
+        "sim_bridge.copy defines the type-mask bit IGN_VEL", "sim_bridge.copy swaps x/y itself",
+        "sim_bridge.copy writes the ENU<->NED matrix"], bad
