@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from offboard.core.setpoint import (FORCE, IGNORE_ACC, IGNORE_POS, IGNORE_VEL, IGNORE_YAW, IGNORE_YAW_RATE,
                                     MAV_FRAME_BODY_NED, MAV_FRAME_LOCAL_NED)
+from sim_bridge.dynamics import Setpoint
 from sim_bridge.params import ParamTable
 
 log = logging.getLogger("sim_bridge.commander")
@@ -73,20 +73,10 @@ def rtl_return_height(rel_ned: np.ndarray, return_alt: float) -> float:
     return height if h < height else min(h, return_alt)  # PX4's constrain(h, current, max)
 
 
-@dataclass(frozen=True)
-class Setpoint:
-    """A decoded, frame-converted (LOCAL NED) offboard setpoint. ``kind`` is the primary loop."""
-    kind: str  # "position" | "velocity" | "acceleration"
-    pos: np.ndarray | None
-    vel: np.ndarray | None
-    acc: np.ndarray | None
-    yaw: float | None
-    yaw_rate: float | None
-
-
 def decode_setpoint(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate: float,
                     body_to_ned: np.ndarray | None) -> Setpoint | str:
-    """Apply PX4's type_mask rules. Returns a Setpoint or a one-line reason why it is ignored.
+    """Apply PX4's type_mask rules. Returns a Setpoint (LOCAL NED, ``kind`` the primary loop's
+    name) or a one-line reason why it is ignored.
 
     Supported: per group (position, velocity, acceleration) all three axes given or all ignored;
     at least one group; no FORCE flag; LOCAL_NED (1), or BODY_NED (8) for velocity/acceleration

@@ -62,9 +62,10 @@ def as_kind(kind: Any) -> SetpointKind:
 
 @dataclass(frozen=True)
 class Setpoint:
-    """A setpoint as the physics takes it (world NED). None / NaN entries are not controlled."""
+    """A setpoint as the physics takes it (world NED); also what the commander decodes from
+    SET_POSITION_TARGET_LOCAL_NED. None / NaN entries are not controlled."""
 
-    kind: SetpointKind
+    kind: SetpointKind | str  # the primary loop: a SetpointKind or its name ("velocity", ...)
     pos: np.ndarray | None = None
     vel: np.ndarray | None = None
     acc: np.ndarray | None = None

@@ -207,7 +207,7 @@ ENU_NED = [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]
 # The simulator's physics setpoint (kind codes, the delay line's rows) is the one left: its
 # readers (sim_bridge/estimator.py, the sim_bridge tests, benchmarks/px4_sitl) still use its
 # field names; remove the entry when they move to offboard.core.setpoint.Setpoint.
-SETPOINT_CLASSES_LEFT = {"sim_bridge.dynamics", "sim_bridge.commander"}
+SETPOINT_CLASSES_LEFT = {"sim_bridge.dynamics"}
 
 
 def _literal(node):
