@@ -165,3 +165,76 @@ def test_demo_exit_status_is_nonzero_when_the_formation_did_not_converge(tmp_pat
     assert code == 1
     assert "NOT CONVERGED: followers" in out.err and "8" in out.err.split("followers", 1)[1]
     assert (tmp_path / "followers.md").exists() and (tmp_path / "summary.json").exists()
+
+
+def test_height_table_measures_altitude_against_the_leaders_true_shape():
+    from offboard.demo.report import height_table
+
+    f = _cube()
+    target = formation_targets(f)
+    end = target.copy()
+    end += (0.0, 0.0, 0.5)                          # everyone 0.5 m low: the leaders' shape moves with them
+    low = [f.index(a) for a in (5, 6, 7, 8)]
+    end[low] += (0.0, 0.0, 1.2)                     # the lower layer 1.2 m below the leaders' shape
+    start = end.copy()
+    start[:, 2] = -5.0
+    rows = {r.id: r for r in height_table(f, _trace(f, start, end), 2.0)}
+    assert sorted(rows) == list(f.followers)
+    for a in (3, 4):
+        assert rows[a].height_error == pytest.approx(0.0, abs=1e-9)
+    for a in (5, 6, 7, 8):
+        assert rows[a].height_error == pytest.approx(-1.2, abs=1e-9)
+        assert rows[a].lowest_altitude == pytest.approx(LOWEST_ALTITUDE_M - 1.7, abs=1e-9)
+
+
+def test_demo_cube_is_the_papers_cube_braced_and_five_times_stiffer():
+    from offboard.formation import partition
+
+    paper = load_formation(resolve_formation("cube"))
+    braced = load_formation(resolve_formation("cube_braced"))
+    assert np.allclose(paper.target(), braced.target())                      # the same places
+    pairs = {tuple(sorted(e)) for e in paper.edges.tolist()}
+    assert pairs <= {tuple(sorted(e)) for e in braced.edges.tolist()}          # every paper edge kept
+    for a in braced.followers:                                               # each follower sees both leaders
+        assert set(braced.leaders) <= set(braced.neighbours(a))
+
+    def lam_min(f):
+        B = partition(f.bearing_laplacian(), f.leader_idx, f.follower_idx, 3)[-1]
+        return np.linalg.eigvalsh(B)[0]
+
+    assert lam_min(paper) == pytest.approx(0.0454, abs=1e-3)
+    assert lam_min(braced) > 5.0 * lam_min(paper)
+
+
+def test_status_line_without_a_terminal_is_one_line_per_update(capsys):
+    import io
+
+    from offboard.demo.status import StatusPrinter
+
+    f = load_formation(resolve_formation("cube"))
+    buf = io.StringIO()
+    s = StatusPrinter(f, buf)
+    s.show(1.5, ["OFFBOARD"] * f.n, [True] * f.n, np.full((f.n, 3), -3.0), np.full(f.n, 0.12), 0.98)
+    s.show(2.5, ["HOLD"] * f.n, [False] * f.n, np.full((f.n, 3), -3.0), np.full(f.n, 0.12), 1.0)
+    s.message("done")
+    s.close()
+    lines = buf.getvalue().splitlines()
+    assert len(lines) == 3 and lines[0].startswith("t= +1.5s 1:OFFB+3m") and lines[0].endswith("rt0.98")
+    assert "8:HOLD-3m e0.12" in lines[1] and lines[2] == "done"
+    quiet = io.StringIO()
+    q = StatusPrinter(f, quiet, enabled=False)
+    q.show(1.0, ["OFFBOARD"] * f.n, [True] * f.n, np.zeros((f.n, 3)), np.zeros(f.n))
+    q.message("still printed")
+    assert quiet.getvalue() == "still printed\n"
+
+
+def test_gain_options_are_parsed_or_refused_with_the_option_named():
+    from types import SimpleNamespace
+
+    from offboard.demo.run import parse_gains
+
+    assert parse_gains(SimpleNamespace(gain=["kw=0", "use_observer=false"])) == {"kw": 0.0, "use_observer": False}
+    with pytest.raises(DemoError, match="--gain"):
+        parse_gains(SimpleNamespace(gain=["kw"]))
+    with pytest.raises(DemoError, match="--gain kw=x"):
+        parse_gains(SimpleNamespace(gain=["kw=x"]))

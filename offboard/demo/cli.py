@@ -31,6 +31,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--setpoint", choices=("velocity", "acceleration"), default="velocity",
                    help="setpoint type the daemons stream (default velocity)")
     p.add_argument("--noise-deg", type=float, default=0.5, help="bearing noise, deg per axis (default 0.5)")
+    p.add_argument("--no-estimate-error", action="store_true",
+                   help="the simulator reports the truth (no PX4-like estimate error; for experiments)")
+    p.add_argument("--gain", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a gain of the follower law (repeatable; for experiments)")
     p.add_argument("--duration", type=float, default=40.0,
                    help="formation flight after the take-off phase, s (default 40; the whole run is ~30 s longer)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default ./demo-out/<UTC time>/)")

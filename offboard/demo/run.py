@@ -68,7 +68,7 @@ async def fly(args, formation: Formation, fpath: Path, out: Path, offset: int, s
     except ConfigError as exc:
         raise DemoError(f"--formation: {exc} (the demo needs leader_positions)") from None
     start_pos = leader_start_positions(f_ned, world, targets)
-    cfg_paths = write_swarm_configs(out / "configs", fpath, port_offset=offset, law=args.law,
+    cfg_paths = write_swarm_configs(out / "configs", fpath, port_offset=offset, law=args.law, gains=parse_gains(args),
                                     setpoint=args.setpoint, reference=reference_document(ref),
                                     start_positions=start_pos, log_dir=str((out / "logs").resolve()),
                                     extra=config_extra(args))
@@ -161,6 +161,21 @@ async def fly(args, formation: Formation, fpath: Path, out: Path, offset: int, s
     return RunResult(trace, wall, cpu, daemons, crashed, interrupted)
 
 
+def parse_gains(args) -> dict:
+    """``--gain NAME=VALUE`` options -> {name: float or bool}."""
+    out = {}
+    for item in getattr(args, "gain", None) or []:
+        name, sep, val = item.partition("=")
+        if not sep or not name:
+            raise DemoError(f"--gain: expected NAME=VALUE, got {item!r}")
+        low = val.strip().lower()
+        try:
+            out[name.strip()] = {"true": True, "false": False}[low] if low in ("true", "false") else float(val)
+        except ValueError:
+            raise DemoError(f"--gain {item}: VALUE must be a number, true or false") from None
+    return out
+
+
 async def main(args) -> int:
     """Check the arguments, fly, report; the exit status."""
     if not (args.duration > 0 and math.isfinite(args.duration)):
@@ -192,6 +207,7 @@ async def main(args) -> int:
     try:
         res = await fly(args, formation, fpath, out, offset, status)
     finally:
+        status.close()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
     f_ned = formation.embed_3d().to_frame("ned")

@@ -25,7 +25,7 @@ from ..reference import Reference
 
 ROOT = Path(__file__).resolve().parents[2]
 FORMATIONS_DIR = ROOT / "configs" / "formations"
-FORMATIONS = ("cube", "pentagon", "lattice27")
+FORMATIONS = ("cube_braced", "cube", "pentagon", "lattice27")  # cube_braced: the paper's cube + diagonals (demo default)
 PROFILES = ("static", "constant", "time-varying", "disturbance")  # leader motion (``--profile``)
 LAWS = ("ndo_px4", "ndo_backstepping", "bearing_plain", "bearing_pd")
 DEFAULT_EDGE_BOUND = 0.3  # |g_ij - g*_ij| per edge: about 17 degrees (see docs/demo.md: the estimate floor)
@@ -127,6 +127,7 @@ def build_world(formation: Formation, f_ned: Formation, args):
     from dataclasses import replace as dc_replace
 
     from sim_bridge.camera import CameraParams
+    from sim_bridge.estimator import EstimateParams
     from sim_bridge.world_config import WindParams, WorldConfig
 
     targets = formation_targets(f_ned)
@@ -134,7 +135,8 @@ def build_world(formation: Formation, f_ned: Formation, args):
     wind = WindParams(DISTURBANCE_WIND_NED, gust_sigma=0.5) if args.profile == "disturbance" else WindParams()
     base = WorldConfig(ids=tuple(f_ned.ids), spawn=tuple(map(tuple, spawn.tolist())), airborne=(False,) * f_ned.n,
                        seed=args.seed, source=f"demo {f_ned.name}")
-    return dc_replace(base, camera=CameraParams(noise_deg=args.noise_deg), wind=wind), targets
+    extra = {"estimate": EstimateParams.off()} if getattr(args, "no_estimate_error", False) else {}
+    return dc_replace(base, camera=CameraParams(noise_deg=args.noise_deg), wind=wind, **extra), targets
 
 
 def leader_start_positions(f_ned: Formation, world, targets: np.ndarray) -> dict[int, list[float]]:

@@ -1,4 +1,5 @@
-"""``offboard demo``'s live status: one line per vehicle redrawn in place on a terminal, one
+"""``offboard demo``'s live status, drawn by ``offboard.offline.progress.StatusLine`` (rich, like
+every console display of the project): one line per vehicle redrawn in place on a terminal, one
 compact line per second otherwise."""
 
 from __future__ import annotations
@@ -6,21 +7,23 @@ from __future__ import annotations
 import sys
 
 from ..formation import Formation
+from ..offline.progress import StatusLine
 
 MODE_SHORT = {"OFFBOARD": "OFFB", "POSCTL": "POSC", "HOLD": "HOLD", "TAKEOFF": "TKOF", "RTL": "RTL",
               "LAND": "LAND"}
 
 
 class StatusPrinter:
-    """~1 Hz progress. On a terminal: one line per vehicle, redrawn in place. Otherwise: one
-    compact line per second (logs and CI stay readable)."""
+    """~1 Hz progress of a demo flight. ``show`` redraws the block; ``message`` prints a line that
+    stays (also when the live status is off: ``--quiet`` silences the status only)."""
 
     def __init__(self, formation: Formation, stream=None, enabled: bool = True):
         self.f = formation
         self.stream = stream if stream is not None else sys.stdout
         self.enabled = enabled
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._drawn = 0
+        self._line = StatusLine(self.stream, enabled=enabled)
+        self._line.console.soft_wrap = True  # the compact line of 8+ vehicles is wider than 80 columns: keep it one line
+        self.tty = self._line.tty
 
     def line_per_vehicle(self, t: float, modes, armed, pos, errs) -> list[str]:
         out = [f"t = {t:+6.1f} s  (t < 0: take-off, leaders to their start; t >= 0: formation flight)"]
@@ -43,17 +46,16 @@ class StatusPrinter:
         """``rt``: simulator seconds per wall second over the last second (1.0 = real time)."""
         if not self.enabled:
             return
-        if self.tty:
-            lines = self.line_per_vehicle(t, modes, armed, pos, errs)
-            lines[0] += f"  simulator at {rt:.2f} x real time"
-            if self._drawn:
-                self.stream.write(f"\x1b[{self._drawn}F")
-            self.stream.write("".join(f"\x1b[2K{ln}\n" for ln in lines))
-            self._drawn = len(lines)
-        else:
-            self.stream.write(self.compact(t, modes, armed, pos, errs) + f" rt{rt:.2f}\n")
-        self.stream.flush()
+        lines = self.line_per_vehicle(t, modes, armed, pos, errs)
+        lines[0] += f"  simulator at {rt:.2f} x real time"
+        self._line.show(lines, self.compact(t, modes, armed, pos, errs) + f" rt{rt:.2f}")
 
     def message(self, text: str) -> None:
-        self._drawn = 0
-        print(text, file=self.stream, flush=True)
+        if self.enabled:
+            self._line.message(text)
+        else:
+            print(text, file=self.stream, flush=True)
+
+    def close(self) -> None:
+        """Stop the live block (the last drawing stays on the terminal)."""
+        self._line.close()
