@@ -1,6 +1,6 @@
 """PX4 commander behaviour of one simulated vehicle: modes, arming, failsafes, commands, and the
-SET_POSITION_TARGET_LOCAL_NED type_mask rules (the bits: ``offboard.core.setpoint``). No I/O: the
-server feeds it messages and sim time.
+offboard setpoints (SET_POSITION_TARGET_LOCAL_NED read by ``offboard.core.setpoint.decode``). No
+I/O: the server feeds it messages and sim time.
 
 Every timer runs on the simulator clock (sim seconds), so faster-than-real-time runs keep PX4's
 timings in sim time. The vehicle publishes its next wake-up time into a shared ``deadlines`` array so
@@ -14,8 +14,7 @@ import math
 
 import numpy as np
 
-from offboard.core.setpoint import (FORCE, IGNORE_ACC, IGNORE_POS, IGNORE_VEL, IGNORE_YAW, IGNORE_YAW_RATE,
-                                    MAV_FRAME_BODY_NED, MAV_FRAME_LOCAL_NED)
+from offboard.core.setpoint import decode
 from sim_bridge.dynamics import Setpoint
 from sim_bridge.params import ParamTable
 
@@ -75,47 +74,10 @@ def rtl_return_height(rel_ned: np.ndarray, return_alt: float) -> float:
 
 def decode_setpoint(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate: float,
                     body_to_ned: np.ndarray | None) -> Setpoint | str:
-    """Apply PX4's type_mask rules. Returns a Setpoint (LOCAL NED, ``kind`` the primary loop's
-    name) or a one-line reason why it is ignored.
-
-    Supported: per group (position, velocity, acceleration) all three axes given or all ignored;
-    at least one group; no FORCE flag; LOCAL_NED (1), or BODY_NED (8) for velocity/acceleration
-    only, rotated by the full attitude ``body_to_ned`` (3x3). Values must be finite where used.
-    """
-    if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
-        return f"frame {frame} not supported"
-    if mask & FORCE:
-        return "force setpoints not supported"
-    groups = []
-    for bits, vals in ((IGNORE_POS, xyz), (IGNORE_VEL, vxyz), (IGNORE_ACC, axyz)):
-        g = mask & bits
-        if g == bits:
-            groups.append(None)
-        elif g == 0:
-            x, y, z = (float(v) for v in vals)
-            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-                return "non-finite setpoint value"
-            groups.append(np.array((x, y, z)))
-        else:
-            return f"type_mask {mask}: partial axes not supported"
-    pos, vel, acc = groups
-    if pos is None and vel is None and acc is None:
-        return f"type_mask {mask}: no position, velocity or acceleration"
-    if frame == MAV_FRAME_BODY_NED:
-        if pos is not None:
-            return "position in BODY_NED not supported"
-        if body_to_ned is None:
-            return "no attitude for BODY_NED"
-        vel = body_to_ned @ vel if vel is not None else None
-        acc = body_to_ned @ acc if acc is not None else None
-    y = None if mask & IGNORE_YAW else float(yaw)
-    yr = None if mask & IGNORE_YAW_RATE else float(yaw_rate)
-    if (y is not None and not math.isfinite(y)) or (yr is not None and not math.isfinite(yr)):
-        return "non-finite yaw or yaw rate"
-    if y is not None:
-        yr = None  # PX4: yaw wins when both are given
-    kind = "position" if pos is not None else ("velocity" if vel is not None else "acceleration")
-    return Setpoint(kind, pos, vel, acc, y, yr)
+    """PX4's type_mask rules (``offboard.core.setpoint.decode``): a Setpoint (LOCAL NED, ``kind``
+    the primary loop's name) or a one-line reason why it is ignored."""
+    r = decode(frame, mask, xyz, vxyz, axyz, yaw, yaw_rate, body_to_ned)
+    return r if isinstance(r, str) else Setpoint(*r)
 
 
 class Commander:

@@ -5,7 +5,8 @@ Vectors are local NED (m, m/s, m/s^2), ``(3,)`` float arrays or None where unuse
 and replaces it by a hold); ``check()`` raises ``SetpointError`` for one that must not be sent,
 and every sender calls it before anything reaches a wire. SET_POSITION_TARGET_LOCAL_NED's
 type-mask bits live here, for both sides of the wire: the daemon's masks and encoding
-(``offboard/mavlink/setpoints.py``) and the simulator's decode (``sim_bridge/commander.py``).
+(``offboard/mavlink/setpoints.py``) and ``decode``, PX4's reading of a received mask (the simulator's
+commander).
 """
 
 from __future__ import annotations
@@ -119,3 +120,51 @@ class Setpoint:
         if self.frame not in FRAMES:
             raise SetpointError(f"setpoint frame {self.frame!r}: PX4 takes only {', '.join(FRAMES)}")
         return self
+
+
+def decode(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate: float,
+           body_to_ned: np.ndarray | None) -> tuple | str:
+    """SET_POSITION_TARGET_LOCAL_NED's fields read with PX4's type_mask rules: ``(kind, position,
+    velocity, acceleration, yaw, yaw_rate)`` in LOCAL NED (``kind`` the primary loop: "position",
+    "velocity" or "acceleration"; the other vectors given are feed-forward, None where ignored),
+    or a one-line reason why PX4 ignores the message.
+
+    Supported: per group (position, velocity, acceleration) all three axes given or all ignored;
+    at least one group; no FORCE flag; LOCAL_NED (1), or BODY_NED (8) for velocity/acceleration
+    only, rotated by the full attitude ``body_to_ned`` (3x3). Values must be finite where used;
+    yaw wins when both yaw and yaw rate are given.
+    """
+    if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
+        return f"frame {frame} not supported"
+    if mask & FORCE:
+        return "force setpoints not supported"
+    groups = []
+    for bits, vals in ((IGNORE_POS, xyz), (IGNORE_VEL, vxyz), (IGNORE_ACC, axyz)):
+        g = mask & bits
+        if g == bits:
+            groups.append(None)
+        elif g == 0:
+            x, y, z = (float(v) for v in vals)
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+                return "non-finite setpoint value"
+            groups.append(np.array((x, y, z)))
+        else:
+            return f"type_mask {mask}: partial axes not supported"
+    pos, vel, acc = groups
+    if pos is None and vel is None and acc is None:
+        return f"type_mask {mask}: no position, velocity or acceleration"
+    if frame == MAV_FRAME_BODY_NED:
+        if pos is not None:
+            return "position in BODY_NED not supported"
+        if body_to_ned is None:
+            return "no attitude for BODY_NED"
+        vel = body_to_ned @ vel if vel is not None else None
+        acc = body_to_ned @ acc if acc is not None else None
+    y = None if mask & IGNORE_YAW else float(yaw)
+    yr = None if mask & IGNORE_YAW_RATE else float(yaw_rate)
+    if (y is not None and not math.isfinite(y)) or (yr is not None and not math.isfinite(yr)):
+        return "non-finite yaw or yaw rate"
+    if y is not None:
+        yr = None  # PX4: yaw wins when both are given
+    kind = "position" if pos is not None else ("velocity" if vel is not None else "acceleration")
+    return kind, pos, vel, acc, y, yr
