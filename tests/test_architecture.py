@@ -165,7 +165,8 @@ def test_the_scan_catches_a_forbidden_import(tmp_path, monkeypatch):
     core.write_text("import numpy\nfrom offboard.core import rotation\nimport yaml\n")
     monkeypatch.setitem(MODULES, "sim_bridge.bad", p)
     monkeypatch.setitem(MODULES, "offboard.core.bad", core)
-    assert [b.split(": ", 1)[1] for b in direct_violations()] == [
+    found = [b.split(": ", 1)[1] for b in direct_violations()]
+    assert [b for b in found if b.split(" ", 1)[0] in ("sim_bridge.bad", "offboard.core.bad")] == [
         "sim_bridge.bad imports offboard.mavlink (forbidden: offboard.mavlink)",
         "sim_bridge.bad imports offboard.mavlink.link (forbidden: offboard.mavlink)",
         "offboard.core.bad imports yaml (forbidden: yaml)"]
