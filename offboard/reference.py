@@ -21,7 +21,6 @@ from functools import cached_property
 import numpy as np
 
 from .core.motion import LeaderVelocity  # the one implementation of v0(t) and its integral
-from .core.rotation import ENU_TO_NED  # noqa: F401  moved to core.rotation (issue 10); shim removed in the final pass
 
 PROFILES = ("static", "constant", "sinusoid")
 

@@ -13,7 +13,8 @@ import pytest
 from offboard.core.setpoint import Setpoint, SetpointError
 from offboard.daemon import Daemon, Outcome, summary_line
 from offboard.mavlink.setpoints import type_mask
-from offboard.reference import ENU_TO_NED, LeaderTracker, Reference
+from offboard.core.rotation import ENU_TO_NED
+from offboard.reference import LeaderTracker, Reference
 
 
 def test_sinusoid_reference_integrates_in_closed_form():
