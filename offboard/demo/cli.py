@@ -20,7 +20,9 @@ class _Deprecated(argparse.Action):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--formation", default="cube", help=f"{' | '.join(FORMATIONS)} | PATH (default cube)")
+    p.add_argument("--formation", default="cube_braced",
+                   help=f"{' | '.join(FORMATIONS)} | PATH (default cube_braced: the paper's cube with 7 diagonals, "
+                        f"5x stiffer; cube: the paper's 11 edges, whose lower layer sags: docs/results/demo_altitude.md)")
     p.add_argument("--profile", choices=PROFILES, default="constant",
                    help="leader motion profile: static, constant v0, time-varying v0, or constant v0 in wind "
                         "(default constant)")

@@ -47,7 +47,8 @@ class StatusPrinter:
         if not self.enabled:
             return
         lines = self.line_per_vehicle(t, modes, armed, pos, errs)
-        lines[0] += f"  simulator at {rt:.2f} x real time"
+        head, sep, rest = lines[0].partition("  (")  # the speed before the explanation: narrow terminals cut the end
+        lines[0] = f"{head}  simulator at {rt:.2f} x real time{sep}{rest}"
         self._line.show(lines, self.compact(t, modes, armed, pos, errs) + f" rt{rt:.2f}")
 
     def message(self, text: str) -> None:
