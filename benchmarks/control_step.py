@@ -4,7 +4,8 @@
 
 Inputs: a cube follower's edges, the daemon's gains and limits, a recorded-like sequence of
 bearings near the formation (noise, a few invalid edges, camera ages up to 40 ms), a reported
-velocity, and a tick interval jittered around 20 ms as the daemon measures it. Interleaved
+velocity, and a tick interval jittered around 20 ms as the daemon measures it (so ndo_backstepping's
+Butterworth is re-designed at every step on both sides, as in the daemon). Interleaved
 repeats, best of them, CPU time (time.process_time), so the load of a shared machine inflates
 both sides alike. Also prints the compile or cache-load time of each kernel in this process.
 
@@ -57,6 +58,8 @@ def inputs(edges: EdgeSet, n: int, seed: int = 1) -> list[tuple]:
 def run(ctrl, seq) -> float:
     """CPU seconds for the daemon's calls over the sequence."""
     ctrl.reset(None)
+    if hasattr(ctrl, "filter"):  # the daemon's tick interval never repeats: no design comes from the cache
+        ctrl.filter._designs.clear()
     t0 = time.process_time()
     for dt, g, valid, v, v0, v0_dot, age in seq:
         ctrl.step(dt, g, valid, v, v0, v0_dot, age=age)

@@ -333,6 +333,10 @@ def _compile_lock(law: str):
         return
     with open(Path(tempfile.gettempdir()) / f"offboard-numba-{os.getuid()}.lock", "a") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
+        if kernel_cached(law):  # another process compiled it meanwhile: load in parallel
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            yield
+            return
         try:
             yield
         finally:
