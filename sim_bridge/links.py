@@ -5,7 +5,8 @@ its sysid and component 0 or 1, or a client's HEARTBEAT: GCS, onboard controller
 frames for other systems, other vehicles' HEARTBEATs and garbage never move it (counted as
 ``peer_refused`` when they come from another address). It falls back to the default remote after
 ``peer_timeout_s`` of silence from the peer. (PX4 SITL locks onto the sender of the first datagram
-it gets, garbage included, for the rest of its run; a client on the default port sees no difference.)
+it gets, garbage included, for the rest of its run: mavlink_receiver.cpp, set_client_source_initialized;
+a client on the default port sees no difference.)
 Datagrams are handled in the protocol callbacks; no threads, no polling.
 """
 
