@@ -168,3 +168,16 @@ def test_errors_as_numpy():
     assert type(make_fast_controller("bearing_based_reference", edges)).__name__ == "BearingBasedReference"
     with pytest.raises(ValueError, match="unknown gain 'k9'"):
         make_fast_controller("ndo_px4", edges, {"k9": 1.0})
+
+
+def test_butterworth_designs_bounded_over_jittered_dt():
+    """The daemon's measured dt never repeats: ndo_backstepping's design cache must not grow with
+    the flight (it did: one entry per tick)."""
+    from offboard.control.filters import MAX_DESIGNS
+
+    edges = cube_edges(8)
+    fast = make_fast_controller("ndo_backstepping", edges, daemon_gains("ndo_backstepping", {}))
+    z = np.zeros((1, 3))
+    for k in range(3 * MAX_DESIGNS):
+        fast.step(0.02 + 1e-5 * k, edges.g_star, None, z, z, z)
+    assert len(fast.filter._designs) == MAX_DESIGNS

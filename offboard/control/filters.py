@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 NYQUIST_FRACTION = 0.45  # the cut-off is clamped below this fraction of the sample rate
+MAX_DESIGNS = 64  # Butterworth designs kept per filter (one per distinct dt)
 
 
 def butter_lowpass_sos(order: int, cutoff_hz: float, fs: float) -> np.ndarray:
@@ -98,6 +99,8 @@ class ButterworthFilter:
         if sos is None:
             fs = 1.0 / dt
             sos = butter_lowpass_sos(self.order, self.effective_cutoff_hz(dt), fs)
+            if len(self._designs) >= MAX_DESIGNS:  # a daemon's measured dt never repeats: bounded, oldest out
+                del self._designs[next(iter(self._designs))]
             self._designs[key] = sos
         return sos
 
