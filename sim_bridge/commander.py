@@ -14,8 +14,7 @@ import math
 
 import numpy as np
 
-from offboard.core.setpoint import decode
-from sim_bridge.dynamics import Setpoint
+from offboard.core.setpoint import Setpoint, decode
 from sim_bridge.params import ParamTable
 
 log = logging.getLogger("sim_bridge.commander")
@@ -74,8 +73,9 @@ def rtl_return_height(rel_ned: np.ndarray, return_alt: float) -> float:
 
 def decode_setpoint(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate: float,
                     body_to_ned: np.ndarray | None) -> Setpoint | str:
-    """PX4's type_mask rules (``offboard.core.setpoint.decode``): a Setpoint (LOCAL NED, ``kind``
-    the primary loop's name) or a one-line reason why it is ignored."""
+    """PX4's type_mask rules (``offboard.core.setpoint.decode``): the core Setpoint (LOCAL NED,
+    ``kind`` the primary loop: position, velocity or acceleration) or a one-line reason why it is
+    ignored."""
     r = decode(frame, mask, xyz, vxyz, axyz, yaw, yaw_rate, body_to_ned)
     return r if isinstance(r, str) else Setpoint(*r)
 

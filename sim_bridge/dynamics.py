@@ -26,51 +26,43 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
 from offboard.core.rotation import to_dcm
+from offboard.core.setpoint import LOOP_OF, LOOPS, Setpoint
 from sim_bridge.position_control import G, VehicleLimits, PositionControl  # noqa: F401  (G, VehicleLimits re-exported)
 from sim_bridge.wind import Wind
 
 PLANT_ACC_MAX = 100.0  # m/s^2 per axis: plant accelerations are clipped (non-finite -> the thrust alone)
 
 
-class SetpointKind(IntEnum):
-    NONE = 0
-    POSITION = 1
-    VELOCITY = 2
-    ACCELERATION = 3
+# The primary loop as an integer code for the physics arrays (Fleet.kind, the delay line's kinds):
+# 0 = no setpoint, then offboard.core.setpoint.LOOPS in order. Setpoints are core Setpoints.
+SetpointKind = IntEnum("SetpointKind", [("NONE", 0)] + [(name.upper(), i + 1) for i, name in enumerate(LOOPS)])
 
-
-_KIND_NAMES = {"none": SetpointKind.NONE, "position": SetpointKind.POSITION,
-               "velocity": SetpointKind.VELOCITY, "acceleration": SetpointKind.ACCELERATION}
+# a core Setpoint's kind (or a loop name, or "none") -> its code
+KIND_CODES = {"none": SetpointKind.NONE, **{kind: SetpointKind[loop.upper()] for kind, loop in LOOP_OF.items()}}
 
 
 def as_kind(kind: Any) -> SetpointKind:
-    """SetpointKind from a SetpointKind, int or name ("position", ...)."""
+    """SetpointKind from a SetpointKind, int or name (a core Setpoint's kind, or "none")."""
     if isinstance(kind, str):
         try:
-            return _KIND_NAMES[kind.lower()]
+            return KIND_CODES[kind.lower()]
         except KeyError:
             raise ValueError(f"unknown setpoint kind {kind!r}") from None
     return SetpointKind(int(kind))
 
 
-@dataclass(frozen=True)
-class Setpoint:
-    """A setpoint as the physics takes it (world NED); also what the commander decodes from
-    SET_POSITION_TARGET_LOCAL_NED. None / NaN entries are not controlled."""
+_NAMES = tuple(code.name.lower() for code in SetpointKind)
 
-    kind: SetpointKind | str  # the primary loop: a SetpointKind or its name ("velocity", ...)
-    pos: np.ndarray | None = None
-    vel: np.ndarray | None = None
-    acc: np.ndarray | None = None
-    yaw: float | None = None
-    yaw_rate: float | None = None
+
+def kind_name(code: int) -> str:
+    """The core Setpoint kind of a SetpointKind code: its loop's name ("none" for NONE)."""
+    return _NAMES[code]
 
 
 class Task(IntEnum):
@@ -219,9 +211,9 @@ class Fleet:
         self._vz_up[k] = self.limits.mpc_z_vel_max_up
         self._set_yaw(k, y, yr)
 
-    def command_setpoint(self, k: int, sp) -> None:
-        """``command`` from any object with kind, pos, vel, acc, yaw, yaw_rate attributes."""
-        self.command(k, sp.kind, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+    def command_setpoint(self, k: int, sp: Setpoint) -> None:
+        """``command`` from a core Setpoint (world NED; its loop from ``kind``)."""
+        self.command(k, sp.kind, sp.position, sp.velocity, sp.acceleration, sp.yaw, sp.yaw_rate)
 
     def command_rows(self, ks: np.ndarray, kinds: np.ndarray, rows: np.ndarray) -> None:
         """``command`` for many vehicles at once: ``ks`` (m,) distinct vehicle indices, ``kinds`` (m,)

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_bridge.dynamics import Setpoint, SetpointKind, as_kind
+from offboard.core.setpoint import Setpoint
+from sim_bridge.dynamics import KIND_CODES, SetpointKind, as_kind, kind_name
 
 
 def _check_nonneg(obj, names) -> None:
@@ -264,11 +265,11 @@ class DelayParams:
         return cls(enabled=False)
 
 
-def _normalised(sp) -> tuple[SetpointKind, np.ndarray, np.ndarray, np.ndarray, float, float]:
-    """Fields of a setpoint-like object with the ones its kind does not use set to NaN."""
+def _normalised(sp: Setpoint) -> tuple[SetpointKind, np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """A setpoint's fields with the ones its loop does not use set to NaN."""
     kind = as_kind(sp.kind)
     f = lambda x: np.full(3, np.nan) if x is None else np.asarray(x, dtype=float).reshape(3)  # noqa: E731
-    pos, vel, acc = f(sp.pos), f(sp.vel), f(sp.acc)
+    pos, vel, acc = f(sp.position), f(sp.velocity), f(sp.acceleration)
     if kind in (SetpointKind.VELOCITY, SetpointKind.ACCELERATION):
         pos[:] = np.nan
     if kind == SetpointKind.ACCELERATION:
@@ -278,7 +279,7 @@ def _normalised(sp) -> tuple[SetpointKind, np.ndarray, np.ndarray, np.ndarray, f
     return kind, pos, vel, acc, y, yr
 
 
-def compose(xy_sp, z_sp) -> Setpoint:
+def compose(xy_sp: Setpoint, z_sp: Setpoint) -> Setpoint:
     """One setpoint from the horizontal (x, y, yaw) part of ``xy_sp`` and the z part of ``z_sp``.
     The kind is the highest loop any axis uses (POSITION > VELOCITY > ACCELERATION); per-axis NaN
     keeps each axis on its own loop, as in PX4's trajectory_setpoint."""
@@ -296,7 +297,7 @@ def compose(xy_sp, z_sp) -> Setpoint:
     else:
         kind = SetpointKind.NONE
     none = lambda a: None if not np.any(np.isfinite(a)) else a  # noqa: E731
-    return Setpoint(kind, none(pos), none(vel), none(acc),
+    return Setpoint(kind_name(kind), none(pos), none(vel), none(acc),
                     None if math.isnan(y) else y, None if math.isnan(yr) else yr)
 
 
@@ -304,8 +305,6 @@ _NAN3 = (math.nan, math.nan, math.nan)
 # columns of a delay-line row: px py pz vx vy vz ax ay az yaw yaw_rate (NaN = not controlled)
 _XY_COLS = np.array([0, 1, 3, 4, 6, 7, 9, 10])  # the horizontal part of a setpoint (with yaw)
 _Z_COLS = np.array([2, 5, 8])
-_KIND_BY_NAME = {"position": SetpointKind.POSITION, "velocity": SetpointKind.VELOCITY,
-                 "acceleration": SetpointKind.ACCELERATION, "none": SetpointKind.NONE}
 
 
 def _three(x) -> tuple:
@@ -316,15 +315,14 @@ def _three(x) -> tuple:
     return tuple(np.asarray(x, dtype=float).reshape(3).tolist())
 
 
-def _row(sp) -> tuple[float, ...]:
+def _row(sp: Setpoint) -> tuple[float, ...]:
     """``_normalised`` as one flat row of 11 floats (the delay line's storage)."""
-    kind = sp.kind
-    kind = _KIND_BY_NAME.get(kind) if type(kind) is str else None
+    kind = KIND_CODES.get(sp.kind)
     if kind is None:
         kind = as_kind(sp.kind)
-    pos = _NAN3 if kind in (SetpointKind.VELOCITY, SetpointKind.ACCELERATION) else _three(sp.pos)
-    vel = _NAN3 if kind == SetpointKind.ACCELERATION else _three(sp.vel)
-    acc = _three(sp.acc)
+    pos = _NAN3 if kind in (SetpointKind.VELOCITY, SetpointKind.ACCELERATION) else _three(sp.position)
+    vel = _NAN3 if kind == SetpointKind.ACCELERATION else _three(sp.velocity)
+    acc = _three(sp.acceleration)
     y = math.nan if sp.yaw is None else float(sp.yaw)
     yr = math.nan if sp.yaw_rate is None else float(sp.yaw_rate)
     return (*pos, *vel, *acc, y, yr)
@@ -343,8 +341,7 @@ class DelayLine:
     """Delays setpoints of ``n`` vehicles: the horizontal part of a setpoint pushed at time t takes
     effect at t + delay_s_xy, its vertical part at t + delay_s_z.
 
-    ``push(t, k, sp)``: sp is any object with kind (SetpointKind or name), pos, vel, acc, yaw,
-    yaw_rate. ``due(t)`` -> [(k, Setpoint)] to pass to ``Fleet.command_setpoint`` (each vehicle at
+    ``push(t, k, sp)``: sp a core Setpoint (offboard.core.setpoint). ``due(t)`` -> [(k, Setpoint)] to pass to ``Fleet.command_setpoint`` (each vehicle at
     most once, only when its effective setpoint changed); ``due_arrays(t)`` -> (ks, kinds, rows) the
     same for ``Fleet.command_rows`` without per-vehicle objects. ``clear(k)`` drops vehicle k's
     pending setpoints (call it when the vehicle leaves OFFBOARD, so a stale setpoint cannot override
@@ -381,7 +378,7 @@ class DelayLine:
     def from_params(cls, n: int, params: DelayParams, origin_ned: np.ndarray | None = None) -> "DelayLine":
         return cls(n, params.delay_s_xy, params.delay_s_z, params.enabled, origin_ned)
 
-    def push(self, t: float, k: int, sp) -> None:
+    def push(self, t: float, k: int, sp: Setpoint) -> None:
         if not 0 <= k < self.n:
             raise IndexError(f"DelayLine: vehicle {k} out of range (n = {self.n})")
         self._new.append((float(t), k, self._seq_next, *_row(sp)))
@@ -452,8 +449,9 @@ class DelayLine:
 
 
 def setpoint_of_row(kind: int, row: np.ndarray) -> Setpoint:
-    """A physics Setpoint from a delay-line row (groups without a finite value -> None)."""
+    """A Setpoint from a delay-line row and its SetpointKind code (groups without a finite value
+    -> None)."""
     none = lambda a: None if not np.any(np.isfinite(a)) else a  # noqa: E731
     y, yr = float(row[9]), float(row[10])
-    return Setpoint(SetpointKind(kind), none(row[0:3].copy()), none(row[3:6].copy()), none(row[6:9].copy()),
+    return Setpoint(kind_name(kind), none(row[0:3].copy()), none(row[3:6].copy()), none(row[6:9].copy()),
                     None if math.isnan(y) else y, None if math.isnan(yr) else yr)

@@ -6,7 +6,9 @@ and replaces it by a hold); ``check()`` raises ``SetpointError`` for one that mu
 and every sender calls it before anything reaches a wire. SET_POSITION_TARGET_LOCAL_NED's
 type-mask bits live here, for both sides of the wire: the daemon's masks and encoding
 (``offboard/mavlink/setpoints.py``) and ``decode``, PX4's reading of a received mask (the simulator's
-commander).
+commander). The simulator flies this same type (its commander, delay line and physics read
+``kind``/``loop`` and the ``position``/``velocity``/``acceleration`` fields; NaN axes in a vector
+are not controlled there, as in PX4's trajectory_setpoint).
 """
 
 from __future__ import annotations
@@ -17,6 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 
 KINDS = ("velocity", "acceleration", "position", "position_velocity")
+# the primary loop PX4 runs for each kind (the others given are feed-forward); the simulator's
+# physics keys its integer codes on these (sim_bridge.dynamics.SetpointKind)
+LOOPS = ("position", "velocity", "acceleration")
+LOOP_OF = {"velocity": "velocity", "acceleration": "acceleration", "position": "position",
+           "position_velocity": "position"}
 FRAMES = ("local_ned", "body_ned")
 _NEEDS = {"velocity": ("velocity",), "acceleration": ("acceleration",), "position": ("position",),
           "position_velocity": ("position", "velocity")}
@@ -97,6 +104,12 @@ class Setpoint:
     def finite(self) -> bool:
         vs = [x for x in (self.position, self.velocity, self.acceleration) if x is not None]
         return bool(vs) and all(np.asarray(x).shape == (3,) and np.all(np.isfinite(x)) for x in vs)
+
+    @property
+    def loop(self) -> str:
+        """The primary loop (one of LOOPS): ``position_velocity`` flies the position loop; an
+        unknown kind is returned as it is."""
+        return LOOP_OF.get(self.kind, self.kind)
 
     @property
     def yaw_usage(self) -> str | None:
