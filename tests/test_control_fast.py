@@ -171,13 +171,29 @@ def test_errors_as_numpy():
 
 
 def test_butterworth_designs_bounded_over_jittered_dt():
-    """The daemon's measured dt never repeats: ndo_backstepping's design cache must not grow with
-    the flight (it did: one entry per tick)."""
+    """The daemon's measured dt never repeats: the numpy ndo_backstepping's design cache must not
+    grow with the flight (it did: one entry per tick)."""
     from offboard.control.filters import MAX_DESIGNS
 
     edges = cube_edges(8)
-    fast = make_fast_controller("ndo_backstepping", edges, daemon_gains("ndo_backstepping", {}))
+    ref = make_controller("ndo_backstepping", edges, daemon_gains("ndo_backstepping", {}))
     z = np.zeros((1, 3))
     for k in range(3 * MAX_DESIGNS):
-        fast.step(0.02 + 1e-5 * k, edges.g_star, None, z, z, z)
-    assert len(fast.filter._designs) == MAX_DESIGNS
+        ref.step(0.02 + 1e-5 * k, edges.g_star, None, z, z, z)
+    assert len(ref.filter._designs) == MAX_DESIGNS
+
+
+@pytest.mark.parametrize("order", range(1, 9))
+def test_compiled_butterworth_design(order):
+    """The compiled design (re-run at every new dt) equals filters.butter_lowpass_sos (itself
+    scipy.signal.butter's, tests/test_control_filters.py), steady state included."""
+    from offboard.control.filters import butter_lowpass_sos, sos_steady_state
+
+    for fs in (20.0, 50.0, 1000.0):
+        for cutoff in (0.1, 2.0, 0.2 * fs, 0.45 * fs):
+            ref = butter_lowpass_sos(order, cutoff, fs)
+            sos, zi = np.zeros(ref.shape), np.zeros((ref.shape[0], 2))
+            FK.butter_lowpass_sos(order, cutoff, fs, sos)
+            FK.sos_steady_state(sos, zi)
+            np.testing.assert_allclose(sos, ref, rtol=1e-12, atol=1e-14, err_msg=f"{order} {cutoff} {fs}")
+            np.testing.assert_allclose(zi, sos_steady_state(ref), rtol=1e-10, atol=1e-12)

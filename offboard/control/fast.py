@@ -23,7 +23,7 @@ from ..batch import kernels as K
 from . import fast_kernels as FK
 from .backstepping import NDOBacksteppingController, _Base
 from .edges import EdgeSet
-from .filters import ButterworthFilter, sos_steady_state
+from .filters import ButterworthFilter
 from .gains import BacksteppingGains, PDGains, PlainGains, PX4LawGains, gains_from_dict
 from .pd import BearingOnlyPD
 from .plain import BearingPlain
@@ -168,7 +168,10 @@ class FastNDOBackstepping(_Fast):
                                                    gn.observer_input == "filtered")
         self._gn = p
         self._og = _observer_gains(gn, gn.observer_hold, gn.protected)
-        self.filter = ButterworthFilter(gn.filter_order, gn.filter_cutoff_hz, self.shape)  # its designs (cached by dt)
+        self.filter = ButterworthFilter(gn.filter_order, gn.filter_cutoff_hz, self.shape)  # its cut-off clamp
+        nsec = (gn.filter_order + 1) // 2
+        self._sos, self._zr = np.zeros((nsec, 6)), np.zeros((nsec, 2))
+        self._zi = np.zeros((nsec, 2, self.edges.na * self.edges.dim))
         self._ag = np.zeros((4,) + self.shape)
         self._lv = np.zeros(edges.m, bool)
         self._fl = np.zeros(FK.N_FLAGS, np.int64)
@@ -184,7 +187,6 @@ class FastNDOBackstepping(_Fast):
         self._fl[:] = 0
         self._fl[FK.F_OBS] = v is not None
         self._fy = np.zeros(self.shape).reshape(-1)
-        self._zi = None
         self._filter_dt = None
         self._out = np.zeros((9,) + self.shape)
         self._out[FK.BO_EHAT], self._out[FK.BO_VHAT] = self._ag[FK.BA_E], self._ag[FK.BA_VHAT]
@@ -198,16 +200,14 @@ class FastNDOBackstepping(_Fast):
         dt, g, valid, has_valid = self._bearing_inputs(dt, g, valid)
         v, v0, v0_dot = self._rows_of(v, "v"), self._rows_of(v0, "v0"), self._rows_of(v0_dot, "v0_dot")
         exact = self._no_exact if alphadot_exact is None else self._rows_of(alphadot_exact, "alphadot_exact")
-        sos = self.filter.design(dt)
-        restart = self._zi is None or dt != self._filter_dt
-        if restart:  # ButterworthFilter.step: a new dt restarts at the steady state of the last output
-            self._zr = np.ascontiguousarray(sos_steady_state(sos), float)
-            self._zi = np.empty((sos.shape[0], 2, self._fy.size))
-            self._filter_dt = dt
+        restart = self._filter_dt is None or dt != self._filter_dt  # ButterworthFilter.step's restart
+        self._filter_dt = dt
+        filt = np.array([self.filter.order, self.filter.effective_cutoff_hz(dt)])
         out = np.empty((9,) + self.shape)
         iout = np.empty((3, self.edges.na), np.int64)
         FK.backstepping_step(dt, g, valid, has_valid, v, v0, v0_dot, exact, alphadot_exact is not None,
-                             self._obs, self._gs, self._gn, self._og, sos, self._zi, restart, self._zr, self._fy,
+                             self._obs, self._gs, self._gn, self._og, filt, self._sos, self._zi, restart, self._zr,
+                             self._fy,
                              self._ag, self._lv, self._fl, out, iout)
         self._out, self._iout = out, iout
         return out[FK.BO_U]

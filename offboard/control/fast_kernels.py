@@ -300,11 +300,60 @@ def _drift(dt, g, ok, v, v0, obs, inv_range, observe_edge, gn, g_dot, ag, fl):
 
 
 @njit(cache=True)
+def butter_lowpass_sos(order, cutoff_hz, fs, sos):
+    """filters.butter_lowpass_sos into sos (ceil(order / 2), 6): the same poles, section order,
+    pairing and gain placement (scipy.signal.butter's), compiled."""
+    n = order
+    warped = 4.0 * math.tan(np.pi * (2.0 * cutoff_hz / fs) / 2.0)
+    analog = np.empty(n, np.complex128)
+    prod = 1.0 + 0.0j
+    for i in range(n):
+        analog[i] = warped * -np.exp(1j * np.pi * (-n + 1 + 2 * i) / (2 * n))
+        prod = prod * (4.0 - analog[i])
+    gain = warped ** n * (1.0 / prod).real
+    nh = (n + 1) // 2  # m <= 0: one pole of each conjugate pair and the real pole of an odd order
+    poles = np.empty(nh, np.complex128)
+    real = np.empty(nh, np.bool_)
+    dist = np.empty(nh)
+    for i in range(nh):
+        poles[i] = (4.0 + analog[i]) / (4.0 - analog[i])
+        real[i] = -n + 1 + 2 * i == 0
+        dist[i] = abs(1.0 - abs(poles[i]))
+    worst_first = np.argsort(dist, kind="mergesort")
+    origin_zero = n % 2 == 1
+    for si in range(nh - 1, -1, -1):
+        p = poles[worst_first[nh - 1 - si]]
+        takes_origin = origin_zero and (abs(p) < abs(p + 1.0) or si == 0)
+        origin_zero = origin_zero and not takes_origin
+        sos[si, 0], sos[si, 1], sos[si, 2] = (1.0, 1.0, 0.0) if takes_origin else (1.0, 2.0, 1.0)
+        sos[si, 3] = 1.0
+        if real[worst_first[nh - 1 - si]]:
+            sos[si, 4], sos[si, 5] = -p.real, 0.0
+        else:
+            sos[si, 4], sos[si, 5] = -2.0 * p.real, p.real * p.real + p.imag * p.imag
+    for k in range(3):
+        sos[0, k] *= gain
+
+
+@njit(cache=True)
+def sos_steady_state(sos, zi):
+    """filters.sos_steady_state into zi (nsec, 2)."""
+    scale = 1.0
+    for k in range(sos.shape[0]):
+        b0, b1, b2, a0, a1, a2 = sos[k, 0], sos[k, 1], sos[k, 2], sos[k, 3], sos[k, 4], sos[k, 5]
+        y = (b0 + b1 + b2) / (a0 + a1 + a2)
+        zi[k, 0] = scale * (y - b0)
+        zi[k, 1] = scale * (b2 - a2 * y)
+        scale *= y
+
+
+@njit(cache=True)
 def backstepping_step(dt, g_in, valid_in, has_valid, v, v0, v0_dot, ad_exact, has_exact, obs, gs,
-                      gn, og, sos, zi, restart_filter, zi_restart, fy, ag, lv, fl, out, iout):
+                      gn, og, filt, sos, zi, restart_filter, zi_restart, fy, ag, lv, fl, out, iout):
     """One period of NDOBacksteppingController.step; iout (3, na) = n_valid, saturated,
-    alpha_saturated. Butterworth: ``sos`` (nsec, 6) for this dt, ``zi`` (nsec, 2, na * d), restarted
-    at the steady state ``zi_restart`` (nsec, 2) of the last output ``fy`` (na * d) if ``restart_filter``."""
+    alpha_saturated. Butterworth (ButterworthFilter.step): if ``restart_filter`` (a new dt), ``sos``
+    (nsec, 6) is designed for ``filt`` = (order, effective cut-off Hz) at 1 / dt and ``zi`` (nsec, 2,
+    na * d) restarts at the steady state (``zi_restart`` (nsec, 2)) of the last output ``fy`` (na * d)."""
     M, d = g_in.shape
     na = v.shape[0]
     g = np.empty((M, d))
@@ -355,6 +404,8 @@ def backstepping_step(dt, g_in, valid_in, has_valid, v, v0, v0_dot, ad_exact, ha
         out[BO_VC, q, :] = v0[q] + alpha[q]
     nsec = sos.shape[0]
     if restart_filter:
+        butter_lowpass_sos(int(filt[0]), filt[1], 1.0 / dt, sos)
+        sos_steady_state(sos, zi_restart)
         for k in range(nsec):
             for e in range(na * d):
                 zi[k, 0, e] = zi_restart[k, 0] * fy[e]
