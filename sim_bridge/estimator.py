@@ -341,9 +341,10 @@ class DelayLine:
     """Delays setpoints of ``n`` vehicles: the horizontal part of a setpoint pushed at time t takes
     effect at t + delay_s_xy, its vertical part at t + delay_s_z.
 
-    ``push(t, k, sp)``: sp a core Setpoint (offboard.core.setpoint). ``due(t)`` -> [(k, Setpoint)] to pass to ``Fleet.command_setpoint`` (each vehicle at
-    most once, only when its effective setpoint changed); ``due_arrays(t)`` -> (ks, kinds, rows) the
-    same for ``Fleet.command_rows`` without per-vehicle objects. ``clear(k)`` drops vehicle k's
+    ``push(t, k, sp)``: sp a core Setpoint (offboard.core.setpoint). ``due(t)`` -> [(k, Setpoint)]
+    to pass to ``Fleet.command_setpoint`` (each vehicle at most once, only when its effective
+    setpoint changed); ``due_arrays(t)`` -> (ks, kinds, rows) the same for ``Fleet.command_rows``
+    without per-vehicle objects, kinds as SetpointKind codes. ``clear(k)`` drops vehicle k's
     pending setpoints (call it when the vehicle leaves OFFBOARD, so a stale setpoint cannot override
     HOLD). Disabled or zero delay: a pushed setpoint is due at once.
 

@@ -7,9 +7,9 @@ modules importing the simulator's server really loads.
 - offboard/core (the I/O-free foundation of both sides) imports none of those, nor sim_bridge,
   nor I/O (sockets, asyncio, pymavlink, MAVSDK, processes, YAML), nor opens files.
 - offboard/control (the control laws) imports no I/O.
-- One of each: no Setpoint class outside offboard.core.setpoint (the simulator's physics setpoint
-  is the listed one left), no ENU<->NED matrix or x/y swap outside offboard.core.rotation, no
-  SET_POSITION_TARGET type-mask bits outside offboard.core.setpoint.
+- One of each: no Setpoint class outside offboard.core.setpoint (the simulator flies the core
+  type too; its physics keeps only integer kind codes), no ENU<->NED matrix or x/y swap outside
+  offboard.core.rotation, no SET_POSITION_TARGET type-mask bits outside offboard.core.setpoint.
 """
 
 from __future__ import annotations
@@ -205,10 +205,6 @@ def test_importing_the_simulator_server_loads_no_controller_link_or_daemon():
 # ---------------------------------------------------------------- one of each (issue 10)
 
 ENU_NED = [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]
-# The simulator's physics setpoint (kind codes, the delay line's rows) is the one left: its
-# readers (sim_bridge/estimator.py, the sim_bridge tests, benchmarks/px4_sitl) still use its
-# field names; remove the entry when they move to offboard.core.setpoint.Setpoint.
-SETPOINT_CLASSES_LEFT = {"sim_bridge.dynamics"}
 
 
 def _literal(node):
@@ -235,8 +231,7 @@ def one_of_each_violations(mods: dict[str, Path] | None = None) -> list[str]:
     for name, path in (mods or MODULES).items():
         tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
         for node in ast.walk(tree):
-            if isinstance(node, ast.ClassDef) and node.name == "Setpoint" and name != "offboard.core.setpoint" \
-                    and name not in SETPOINT_CLASSES_LEFT:
+            if isinstance(node, ast.ClassDef) and node.name == "Setpoint" and name != "offboard.core.setpoint":
                 bad.append(f"{where(path, node.lineno)}: {name} defines its own Setpoint (use offboard.core.setpoint)")
             if name == "offboard.core.rotation":
                 continue

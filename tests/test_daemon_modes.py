@@ -45,7 +45,7 @@ from offboard.flightlog import read_log
 from offboard.formation import bearing_error, bearings
 from offboard.formation_file import load_formation
 from offboard.reference import LeaderTracker
-from sim_bridge.dynamics import SetpointKind
+from sim_bridge.dynamics import as_kind
 from sim_bridge.server import SimBridge
 from test_daemon_flight import (PENTAGON, PENTAGON_SCALE, PHYSICS_HZ, TEST_EXTRA, TEST_RATE_HZ, fly_swarm,
                                 perturbed_world)
@@ -171,8 +171,7 @@ async def test_acceleration_bearing_pd_and_sinusoid_reference(port_plan, tmp_pat
         want = "position_velocity" if c.is_leader else FOLLOWER_MODES[c.vehicle.id][1]
         assert kinds == {want}, (c.vehicle.id, c.control.law, kinds)
         k = list(f.ids).index(c.vehicle.id)
-        sim_kind = "position" if want == "position_velocity" else want
-        share = float(np.mean(applied[:, k] == int(SetpointKind[sim_kind.upper()])))
+        share = float(np.mean(applied[:, k] == int(as_kind(want))))  # position_velocity flies the position loop
         assert share > 0.9, (c.vehicle.id, want, share)
         assert (lg.header["law"], lg.header["setpoint"]) == (c.control.law, c.control.setpoint)
         assert lg.data["state"][-1] == "stopped"

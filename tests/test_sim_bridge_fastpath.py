@@ -21,8 +21,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from offboard.formation_file import load_formation
 from sim_bridge import telemetry as tm
-from sim_bridge.commander import Setpoint as Px4Setpoint
-from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind
+from offboard.core.setpoint import Setpoint
+from sim_bridge.dynamics import Fleet, as_kind
 from sim_bridge.estimator import DelayLine, compose, setpoint_of_row
 from sim_bridge.framing import FrameEncoder, decode_set_position_target_local_ned
 from sim_bridge.position_control import VehicleLimits
@@ -36,10 +36,10 @@ class ReferenceDelayLine:
     Delays setpoints of ``n`` vehicles: the horizontal part of a setpoint pushed at time t takes
     effect at t + delay_s_xy, its vertical part at t + delay_s_z.
 
-    ``push(t, k, sp)``: sp is any object with kind (SetpointKind or name), pos, vel, acc, yaw,
-    yaw_rate. ``due(t)`` -> [(k, Setpoint)] to pass to ``Fleet.command_setpoint`` (each vehicle at
-    most once, only when its effective setpoint changed). ``clear(k)`` drops vehicle k's pending
-    setpoints (call it when the vehicle leaves OFFBOARD, so a stale setpoint cannot override HOLD).
+    ``push(t, k, sp)``: sp a core Setpoint. ``due(t)`` -> [(k, Setpoint)] to pass to
+    ``Fleet.command_setpoint`` (each vehicle at most once, only when its effective setpoint changed).
+    ``clear(k)`` drops vehicle k's pending setpoints (call it when the vehicle leaves OFFBOARD, so a
+    stale setpoint cannot override HOLD).
     Disabled or zero delay: a pushed setpoint is due at once.
 
     ``origin_ned`` (n, 3), optional: setpoints are pushed in each vehicle's LOCAL_NED (as received
@@ -92,14 +92,15 @@ class ReferenceDelayLine:
             if cur[0] is None or cur[1] is None or (cur[0] is old[0] and cur[1] is old[1]):
                 continue
             sp = compose(cur[0][1], cur[1][1])
-            if self.origin is not None and sp.pos is not None:
-                sp = Setpoint(sp.kind, sp.pos + self.origin[k], sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+            if self.origin is not None and sp.position is not None:
+                sp = Setpoint(sp.kind, sp.position + self.origin[k], sp.velocity, sp.acceleration, sp.yaw,
+                              sp.yaw_rate)
             out.append((k, sp))
         return out
 
 
-def random_setpoint(rng) -> Px4Setpoint:
-    """A random setpoint as px4.decode_setpoint produces them (all three groups possible)."""
+def random_setpoint(rng) -> Setpoint:
+    """A random setpoint as commander.decode_setpoint produces them (all three groups possible)."""
     g = lambda p: np.round(rng.normal(size=3), 2) if rng.random() < p else None
     while True:
         pos, vel, acc = g(0.4), g(0.6), g(0.3)
@@ -108,13 +109,13 @@ def random_setpoint(rng) -> Px4Setpoint:
     kind = "position" if pos is not None else ("velocity" if vel is not None else "acceleration")
     yaw = float(rng.normal()) if rng.random() < 0.3 else None
     yr = float(rng.normal()) if yaw is None and rng.random() < 0.3 else None
-    return Px4Setpoint(kind, pos, vel, acc, yaw, yr)
+    return Setpoint(kind, pos, vel, acc, yaw, yr)
 
 
 def same_setpoint(a: Setpoint, b: Setpoint) -> bool:
-    if SetpointKind(int(a.kind)) != SetpointKind(int(b.kind)):
+    if as_kind(a.kind) != as_kind(b.kind):
         return False
-    for x, y in ((a.pos, b.pos), (a.vel, b.vel), (a.acc, b.acc)):
+    for x, y in ((a.position, b.position), (a.velocity, b.velocity), (a.acceleration, b.acceleration)):
         if (x is None) != (y is None):
             return False
         if x is not None and not np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True):
@@ -150,8 +151,8 @@ def test_vectorised_delay_line_releases_what_the_reference_releases(seed, d_xy, 
 
 
 def test_compose_agrees_with_the_delay_line_rows():
-    xy = Px4Setpoint("velocity", None, np.array([1.0, 2.0, 3.0]), None, 0.5, None)
-    z = Px4Setpoint("position", np.array([5.0, 6.0, -7.0]), None, None, None, None)
+    xy = Setpoint("velocity", None, np.array([1.0, 2.0, 3.0]), None, 0.5, None)
+    z = Setpoint("position", np.array([5.0, 6.0, -7.0]), None, None, None, None)
     line = DelayLine(1, 0.5, 0.2)
     line.push(0.0, 0, xy)
     line.push(0.4, 0, z)
@@ -171,7 +172,7 @@ def test_command_rows_sets_the_state_command_setpoint_sets():
             if rng.random() < 0.7:
                 sp = random_setpoint(rng)
                 if rnd % 7 == 3 and k == 2:
-                    sp = Px4Setpoint("position", np.array([1.0, 2.0, -3.0]), None, None, 7.0, None)  # wraps
+                    sp = Setpoint("position", np.array([1.0, 2.0, -3.0]), None, None, 7.0, None)  # wraps
                 line.push(rnd, k, sp)
         ks, kinds, rows = line.due_arrays(rnd)
         f1.command_rows(ks, kinds, rows)
@@ -400,5 +401,5 @@ async def test_server_counts_setpoint_frames_on_the_fast_path_like_pymavlink(por
         assert c["setpoints"] == 3  # good, the all-zero one (truncated payload), MAVLink 1
         assert c["bad_frames"] == 1 and c["wrong_target"] == 1 and c["truncated"] == 1
         assert c["frames"] == 4 and c["handler_errors"] == 0
-        assert sim.vehicles[0].last_setpoint.vel[0] == pytest.approx(0.7)
+        assert sim.vehicles[0].last_setpoint.velocity[0] == pytest.approx(0.7)
     tr.close()

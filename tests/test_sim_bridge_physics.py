@@ -11,7 +11,8 @@ from offboard.formation_file import load_formation
 from offboard.core.plants import build_plant
 from offboard.configfile import ConfigError
 from sim_bridge.estimator import DelayLine, DelayParams, EstimateModel, EstimateParams, compose
-from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind, quaternion_to_rotation
+from offboard.core.setpoint import Setpoint
+from sim_bridge.dynamics import Fleet, SetpointKind, quaternion_to_rotation
 from sim_bridge.position_control import G, VehicleLimits
 from sim_bridge.wind import Wind
 from sim_bridge.world_config import WorldConfig, geodetic_to_ned, ned_to_geodetic
@@ -42,7 +43,7 @@ def test_velocity_step_matches_sih_through_the_default_delay():
     the step after 1 s, 0.77-0.80 after 3 s (tests/test_px4_fidelity.py replays the recording)."""
     f = hover()
     line = DelayLine.from_params(1, DelayParams())
-    line.push(0.0, 0, Setpoint(V, vel=np.array([2.0, 0.0, 0.0])))
+    line.push(0.0, 0, Setpoint.vel(np.array([2.0, 0.0, 0.0])))
     seen = {}
     for i in range(int(3 / DT)):
         for k, sp in line.due(f.t):
@@ -75,7 +76,7 @@ def test_loop_behaves_like_the_observed_delays():
     for i in range(steps):
         if i % 4 == 0:  # setpoints at 25 Hz, like the daemon
             for k in range(n):
-                line.push(i * dt, k, Setpoint(V, vel=sp[i, k]))
+                line.push(i * dt, k, Setpoint.vel(sp[i, k]))
         for k, s in line.due(i * dt):
             f.command_setpoint(k, s)
         f.step(dt)
@@ -396,35 +397,35 @@ def test_the_loop_flies_the_estimate_so_zero_velocity_drifts():
 
 def test_delay_line_delays_horizontal_and_vertical_parts():
     line = DelayLine(2, delay_s_xy=0.5, delay_s_z=0.2)
-    line.push(0.0, 0, Setpoint(V, vel=np.array([1.0, 2.0, 3.0]), yaw=0.5))
+    line.push(0.0, 0, Setpoint.vel(np.array([1.0, 2.0, 3.0]), yaw=0.5))
     assert line.due(0.19) == []
     assert line.due(0.49) == []  # z is due but x, y are not: nothing is released half-built
     (k, sp), = line.due(0.5)
-    assert k == 0 and sp.kind == V and sp.yaw == 0.5
-    np.testing.assert_allclose(sp.vel, [1.0, 2.0, 3.0])
-    line.push(1.0, 0, Setpoint("position", pos=np.array([5.0, 6.0, -7.0])))
+    assert k == 0 and sp.kind == "velocity" and sp.yaw == 0.5
+    np.testing.assert_allclose(sp.velocity, [1.0, 2.0, 3.0])
+    line.push(1.0, 0, Setpoint.pos(np.array([5.0, 6.0, -7.0])))
     (k, sp), = line.due(1.2)  # new z (position), old x, y (velocity)
-    assert sp.kind == P
-    np.testing.assert_allclose(sp.pos, [np.nan, np.nan, -7.0])
-    np.testing.assert_allclose(sp.vel, [1.0, 2.0, np.nan])
+    assert sp.kind == "position"
+    np.testing.assert_allclose(sp.position, [np.nan, np.nan, -7.0])
+    np.testing.assert_allclose(sp.velocity, [1.0, 2.0, np.nan])
     assert line.due(1.3) == []  # nothing changed
     (k, sp), = line.due(1.5)
-    np.testing.assert_allclose(sp.pos, [5.0, 6.0, -7.0])
-    assert sp.vel is None
-    line.push(2.0, 1, Setpoint(A, acc=np.array([1.0, 0, 0])))
+    np.testing.assert_allclose(sp.position, [5.0, 6.0, -7.0])
+    assert sp.velocity is None
+    line.push(2.0, 1, Setpoint.acc(np.array([1.0, 0, 0])))
     line.clear(1)
     assert line.due(5.0) == []
 
 
 def test_delay_line_disabled_is_immediate_and_composition_keeps_axes():
     line = DelayLine(1, enabled=False)
-    line.push(3.0, 0, Setpoint(A, acc=np.array([0.1, 0.2, 0.3]), yaw_rate=0.1))
+    line.push(3.0, 0, Setpoint.acc(np.array([0.1, 0.2, 0.3]), yaw_rate=0.1))
     (k, sp), = line.due(3.0)
-    assert sp.kind == A and sp.yaw_rate == 0.1
-    sp = compose(Setpoint(P, pos=np.array([1.0, 2.0, 3.0]), vel=np.array([0.1, 0.1, 0.1])),
-                 Setpoint(A, acc=np.array([0.0, 0.0, -1.0])))
-    np.testing.assert_allclose(sp.pos, [1.0, 2.0, np.nan])
-    np.testing.assert_allclose(sp.acc, [np.nan, np.nan, -1.0])
+    assert sp.kind == "acceleration" and sp.yaw_rate == 0.1
+    sp = compose(Setpoint.pos_vel(np.array([1.0, 2.0, 3.0]), np.array([0.1, 0.1, 0.1])),
+                 Setpoint.acc(np.array([0.0, 0.0, -1.0])))
+    np.testing.assert_allclose(sp.position, [1.0, 2.0, np.nan])
+    np.testing.assert_allclose(sp.acceleration, [np.nan, np.nan, -1.0])
 
 
 def test_delay_line_converts_local_positions_to_world():
@@ -433,10 +434,10 @@ def test_delay_line_converts_local_positions_to_world():
     line = w.make_delay_line()
     k = 2
     assert np.any(w.home_ned[k] != 0)
-    line.push(0.0, k, Setpoint(P, pos=np.array([1.0, 2.0, -4.0]), vel=np.array([0.5, 0.0, 0.0])))
+    line.push(0.0, k, Setpoint("position", position=np.array([1.0, 2.0, -4.0]), velocity=np.array([0.5, 0.0, 0.0])))
     (kk, sp), = line.due(1.0)
-    np.testing.assert_allclose(sp.pos, w.home_ned[k] + [1.0, 2.0, -4.0])
-    np.testing.assert_allclose(sp.vel, [0.5, 0.0, 0.0])  # velocities are frame-free
+    np.testing.assert_allclose(sp.position, w.home_ned[k] + [1.0, 2.0, -4.0])
+    np.testing.assert_allclose(sp.velocity, [0.5, 0.0, 0.0])  # velocities are frame-free
     np.testing.assert_allclose(w.to_local(w.home_ned)[k], 0.0)
 
 
@@ -444,7 +445,7 @@ def test_delay_line_in_the_loop_shifts_the_response():
     def t_cross(delay):
         f = hover()
         line = DelayLine(1, delay_s_xy=delay, delay_s_z=delay)
-        line.push(0.0, 0, Setpoint(V, vel=np.array([1.0, 0.0, 0.0])))
+        line.push(0.0, 0, Setpoint.vel(np.array([1.0, 0.0, 0.0])))
         while f.vel[0, 0] < 0.3:
             for k, sp in line.due(f.t):
                 f.command_setpoint(k, sp)

@@ -19,7 +19,8 @@ from sim_bridge.params import (
     int_to_wire,
     wire_to_int,
 )
-from sim_bridge.commander import Setpoint, decode_setpoint
+from offboard.core.setpoint import Setpoint
+from sim_bridge.commander import decode_setpoint
 
 
 @given(st.integers(min_value=-(2**31), max_value=2**31 - 1))
@@ -61,15 +62,15 @@ def test_decode_setpoint_kinds_yaw_and_body_rotation():
     sp = decode_setpoint(1, 2503, (0, 0, 0), (1, 2, 3), (0, 0, 0), 0.5, 0.2, None)
     assert isinstance(sp, Setpoint) and sp.kind == "velocity" and sp.yaw == 0.5 and sp.yaw_rate is None
     sp = decode_setpoint(1, 1087, (0, 0, 0), (0, 0, 0), (1, 0, 0), 0.5, 0.2, None)
-    assert sp.kind == "acceleration" and sp.yaw is None and sp.yaw_rate == 0.2 and sp.vel is None
+    assert sp.kind == "acceleration" and sp.yaw is None and sp.yaw_rate == 0.2 and sp.velocity is None
     sp = decode_setpoint(1, 2496, (1, 2, -3), (0.5, 0, 0), (0, 0, 0), 0.1, 0, None)
-    assert sp.kind == "position" and sp.vel.tolist() == [0.5, 0, 0] and sp.acc is None
+    assert sp.kind == "position" and sp.velocity.tolist() == [0.5, 0, 0] and sp.acceleration is None
     sp = decode_setpoint(1, 0, (1, 2, -3), (0.5, 0, 0), (0, 0, 1), 0.1, 0.3, None)  # yaw wins
-    assert sp.yaw == 0.1 and sp.yaw_rate is None and sp.acc.tolist() == [0, 0, 1]
+    assert sp.yaw == 0.1 and sp.yaw_rate is None and sp.acceleration.tolist() == [0, 0, 1]
     sp = decode_setpoint(8, 1479, (0, 0, 0), (1, 0, -1), (0, 0, 0), 0, 0, _rz(math.pi / 2))
-    assert sp.vel == pytest.approx([0, 1, -1])
+    assert sp.velocity == pytest.approx([0, 1, -1])
     sp = decode_setpoint(8, 3135, (0, 0, 0), (0, 0, 0), (0, 2, 0), 0, 0, _rz(math.pi / 2))
-    assert sp.acc == pytest.approx([-2, 0, 0])
+    assert sp.acceleration == pytest.approx([-2, 0, 0])
 
 
 @pytest.mark.parametrize("frame,mask,vel,why", [

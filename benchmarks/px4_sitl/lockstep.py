@@ -35,7 +35,8 @@ import metrics  # noqa: E402
 from offboard.config import DAEMON_GAINS  # noqa: E402
 from offboard.control import EdgeSet, make_controller  # noqa: E402
 from offboard.formation_file import load_formation  # noqa: E402
-from sim_bridge.dynamics import Fleet, Setpoint, SetpointKind  # noqa: E402
+from offboard.core.setpoint import Setpoint  # noqa: E402
+from sim_bridge.dynamics import Fleet  # noqa: E402
 from sim_bridge.estimator import DelayLine, EstimateModel, EstimateParams  # noqa: E402
 from sim_bridge.position_control import VehicleLimits  # noqa: E402
 
@@ -85,10 +86,10 @@ def fly(setup: dict, law: dict, seed: int, estimate: EstimateParams) -> dict:
             t_cam = t
         if i % ctrl_every == 0:
             for k in leaders:  # PX4's position hold at the slot (the daemon's pos_vel setpoint)
-                line.push(t, int(k), Setpoint(SetpointKind.POSITION, target[k], np.zeros(3), None, 0.0, None))
+                line.push(t, int(k), Setpoint.pos_vel(target[k], np.zeros(3), yaw=0.0))
             if i < steps_hold:
                 for k in fi:
-                    line.push(t, int(k), Setpoint(SetpointKind.POSITION, start[k], np.zeros(3), None, 0.0, None))
+                    line.push(t, int(k), Setpoint.pos_vel(start[k], np.zeros(3), yaw=0.0))
             else:
                 _, v_est = est.estimate(fleet.pos, fleet.vel)
                 age = np.full(valid.shape, t - t_cam + 0.01)
@@ -98,7 +99,7 @@ def fly(setup: dict, law: dict, seed: int, estimate: EstimateParams) -> dict:
                 s = np.linalg.norm(u, axis=1, keepdims=True)
                 u = u * np.minimum(1.0, MAX_SPEED / np.maximum(s, 1e-9))
                 for r, k in enumerate(fi):
-                    line.push(t, int(k), Setpoint(SetpointKind.VELOCITY, None, u[r], None, 0.0, None))
+                    line.push(t, int(k), Setpoint.vel(u[r], yaw=0.0))
         for k, sp in line.due(t):
             fleet.command_setpoint(k, sp)
         fleet.step(DT)
@@ -138,7 +139,7 @@ def leader_floor_only(setup: dict, estimate: EstimateParams, worlds: int = 24) -
         est = EstimateModel(f.n, estimate, np.random.default_rng(100 + w))
         fleet = Fleet(f.n, VehicleLimits(), T, np.ones(f.n, bool), estimator=est)
         for k in range(f.n):
-            fleet.command(k, SetpointKind.POSITION, pos=T[k], vel=np.zeros(3))
+            fleet.command(k, "position", pos=T[k], vel=np.zeros(3))
         P = []
         for i in range(6000):
             fleet.step(0.01)

@@ -235,9 +235,10 @@ class RecordedDisturbance:
 
 
 def setpoint_of(s: Segment):
+    from offboard.core.setpoint import Setpoint
     from sim_bridge.estimator import kinds_of
-    from sim_bridge.dynamics import Setpoint, SetpointKind
-    kind = SetpointKind(int(kinds_of(np.r_[s.sp, np.nan, np.nan][None])[0]))
+    from sim_bridge.dynamics import kind_name
+    kind = kind_name(int(kinds_of(np.r_[s.sp, np.nan, np.nan][None])[0]))
     part = lambda v: v.copy() if np.isfinite(v).any() else None  # noqa: E731
     return Setpoint(kind, part(s.sp[0:3]), part(s.sp[3:6]), part(s.sp[6:9]))
 
