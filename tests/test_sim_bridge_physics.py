@@ -11,8 +11,8 @@ from offboard.formation_file import load_formation
 from offboard.core.plants import build_plant
 from offboard.configfile import ConfigError
 from sim_bridge.estimator import DelayLine, DelayParams, EstimateModel, EstimateParams, compose
-from offboard.core.setpoint import Setpoint
-from sim_bridge.dynamics import Fleet, SetpointKind, quaternion_to_rotation
+from offboard.core.setpoint import KINDS, Setpoint
+from sim_bridge.dynamics import Fleet, SetpointKind, as_kind, kind_name, quaternion_to_rotation
 from sim_bridge.position_control import G, VehicleLimits
 from sim_bridge.wind import Wind
 from sim_bridge.world_config import WorldConfig, geodetic_to_ned, ned_to_geodetic
@@ -439,6 +439,19 @@ def test_delay_line_converts_local_positions_to_world():
     np.testing.assert_allclose(sp.position, w.home_ned[k] + [1.0, 2.0, -4.0])
     np.testing.assert_allclose(sp.velocity, [0.5, 0.0, 0.0])  # velocities are frame-free
     np.testing.assert_allclose(w.to_local(w.home_ned)[k], 0.0)
+
+
+def test_kind_codes_follow_the_core_setpoint_kinds():
+    # one Setpoint type: the physics' codes are the core kinds' loops (position_velocity flies position)
+    assert [as_kind(k) for k in KINDS] == [V, A, P, P]
+    assert [Setpoint("velocity").loop, Setpoint("position_velocity").loop] == ["velocity", "position"]
+    assert [kind_name(c) for c in SetpointKind] == ["none", "position", "velocity", "acceleration"]
+    line = DelayLine(1, enabled=False)
+    line.push(0.0, 0, Setpoint.pos_vel([1.0, 2.0, -3.0], [0.5, 0.0, 0.0], yaw=0.2))
+    ks, kinds, rows = line.due_arrays(0.0)
+    assert kinds.tolist() == [P] and rows[0, :6].tolist() == [1.0, 2.0, -3.0, 0.5, 0.0, 0.0]
+    with pytest.raises(ValueError, match="unknown setpoint kind 'hover'"):
+        as_kind("hover")
 
 
 def test_delay_line_in_the_loop_shifts_the_response():
