@@ -344,13 +344,12 @@ def _compile_lock(law: str):
 
 
 def _exercise(ctrl) -> None:
-    """One dummy step (compiles or loads the kernel for the daemon's argument types), then reset."""
+    """One dummy step: compiles or loads the kernel for the daemon's argument types."""
     m, d = ctrl.edges.m, ctrl.edges.dim
     g = np.zeros((m, d))
     g[:, 0] = 1.0
     z = np.zeros(ctrl.shape)
     ctrl.step(0.02, g, np.ones(m, bool), z, z, z, age=np.zeros(m))
-    ctrl.reset(None)
 
 
 def make_fast_controller(law: str, edges: EdgeSet, gains_dict: dict | None = None, batch_shape: tuple = ()):
@@ -362,10 +361,10 @@ def make_fast_controller(law: str, edges: EdgeSet, gains_dict: dict | None = Non
     if law not in FAST_LAWS or tuple(batch_shape):
         return make_controller(law, edges, gains_dict, batch_shape)
     cls, gains_cls = FAST_LAWS[law]
-    ctrl = cls(edges, gains_from_dict(gains_cls, dict(gains_dict or {}), law))
+    gains = gains_from_dict(gains_cls, dict(gains_dict or {}), law)
     with _compile_lock(law):
-        _exercise(ctrl)
-    return ctrl
+        _exercise(cls(edges, gains))  # a twin: state a reset keeps (d_hat) must not see the dummy step
+    return cls(edges, gains)
 
 
 def warm(laws=tuple(FAST_LAWS), m: int = 3) -> None:
