@@ -9,6 +9,15 @@ from offboard.core.ports import PortPlan
 from offboard.ports import find_free_offset
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_controllers():
+    """Fill numba's cache once (cold in a fresh clone: ~20 CPU-s) before any test starts daemons,
+    so their start-up timing is the daemon's, not the compiler's."""
+    from offboard.daemon.compile_cache import warm
+
+    warm()
+
+
 @pytest.fixture
 def port_plan() -> PortPlan:
     """A port plan on free ports (never assumes 14540 is free)."""

@@ -5,17 +5,12 @@
 
 ``make_fast_controller(law, edges, gains)`` is ``make_controller``'s twin; construction compiles the
 law's kernel (or loads it from numba's cache) and runs one dummy step, so a flying daemon never
-compiles. ``warm()`` does that for every law once (e.g. in a parent before it spawns daemons).
+compiles. The daemon builds it through ``offboard.daemon.compile_cache`` (one compile among daemons
+started together; ``warm()`` for a parent before it spawns daemons).
 """
 
 from __future__ import annotations
 
-import fcntl
-import os
-import sys
-import tempfile
-from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 
@@ -324,25 +319,6 @@ def kernel_cached(law: str) -> bool:
         return False
 
 
-@contextmanager
-def _compile_lock(law: str):
-    """On a cold cache, one process compiles while the others wait (no CPU) and then load its
-    result: daemons started together pay one compile, not one each."""
-    if kernel_cached(law):
-        yield
-        return
-    with open(Path(tempfile.gettempdir()) / f"offboard-numba-{os.getuid()}.lock", "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        if kernel_cached(law):  # another process compiled it meanwhile: load in parallel
-            fcntl.flock(fh, fcntl.LOCK_UN)
-            yield
-            return
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
 def _exercise(ctrl) -> None:
     """One dummy step: compiles or loads the kernel for the daemon's argument types."""
     m, d = ctrl.edges.m, ctrl.edges.dim
@@ -362,18 +338,5 @@ def make_fast_controller(law: str, edges: EdgeSet, gains_dict: dict | None = Non
         return make_controller(law, edges, gains_dict, batch_shape)
     cls, gains_cls = FAST_LAWS[law]
     gains = gains_from_dict(gains_cls, dict(gains_dict or {}), law)
-    with _compile_lock(law):
-        _exercise(cls(edges, gains))  # a twin: state a reset keeps (d_hat) must not see the dummy step
+    _exercise(cls(edges, gains))  # a twin: state a reset keeps (d_hat) must not see the dummy step
     return cls(edges, gains)
-
-
-def warm(laws=tuple(FAST_LAWS), m: int = 3) -> None:
-    """Compile (or load from numba's cache) every law's kernel once, for one agent with m edges
-    in 3-D: a parent process calls this before it starts daemons, so they find the cache filled."""
-    edges = EdgeSet(np.zeros(1, int), np.zeros(m, int), np.arange(1, m + 1), np.tile([1.0, 0.0, 0.0], (m, 1)))
-    for law in laws:
-        make_fast_controller(law, edges)
-
-
-if __name__ == "__main__":  # python -m offboard.control.fast [LAW ...]: fill numba's cache (CI, install)
-    warm(sys.argv[1:] or tuple(FAST_LAWS))

@@ -29,7 +29,7 @@ import numpy as np
 from ..bearings.book import BearingBook
 from ..config import DroneConfig
 from ..control import EdgeSet
-from ..control.fast import make_fast_controller
+from .compile_cache import build_controller
 from ..core.setpoint import Setpoint, SetpointError
 from ..safety import Envelope, Mode, Supervisor
 from . import policy, record
@@ -89,7 +89,7 @@ class Daemon:
         self.sup = Supervisor(cfg.timeouts.bearing_loss_s, cfg.timeouts.link_loss_s, cfg.control.min_neighbours)
         f = cfg.formation
         self.edges = EdgeSet.for_agents(f, [self.id])
-        self.ctrl = make_fast_controller(cfg.control.law, self.edges, cfg.control.controller_gains(cfg.limits))
+        self.ctrl = build_controller(cfg.control.law, self.edges, cfg.control.controller_gains(cfg.limits))
         self.neighbours = cfg.neighbours  # ascending ids: the flight log's column order
         self.edge_ids = [f.ids[j] for j in self.edges.neighbour]  # the book's and the controller's order
         self.book = BearingBook(self.id, self.edge_ids, cfg.bearings.max_age_s, cfg.bearings.max_future_s)

@@ -59,6 +59,9 @@ class RunResult:
 async def fly(args, formation: Formation, fpath: Path, out: Path, offset: int, status: StatusPrinter) -> RunResult:
     from sim_bridge.server import SimBridge
 
+    from ..control.fast import FAST_LAWS, kernel_cached
+    from ..daemon.compile_cache import warm
+
     f_ned = formation.embed_3d().to_frame("ned")
     ids = f_ned.ids
     n = f_ned.n
@@ -81,6 +84,9 @@ async def fly(args, formation: Formation, fpath: Path, out: Path, offset: int, s
     interrupted = False
     cpu_last: dict[str, float] = {}
     wall0, cpu0, child0 = time.monotonic(), self_cpu_seconds(), children_cpu_seconds()
+    if args.law in FAST_LAWS and not kernel_cached(args.law):
+        status.message(f"offboard demo: compiling {args.law} for the daemons (once; numba caches it)")
+    warm([args.law] if args.law in FAST_LAWS else [])  # the daemons then load it: none compiles in flight
     # built right before it starts: its camera clock (UNIX stamps on bearings) starts at construction
     sim = SimBridge(formation, world, PortPlan(offset), speed=1.0, seed=args.seed)
     try:
