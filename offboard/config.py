@@ -90,7 +90,7 @@ class ControlConfig:
     min_neighbours: int = spec(2, ge=1, doc="fewer valid neighbour bearings than this for timeouts.bearing_loss_s "
                                             "-> hold (one bearing, or parallel ones, does not fix a position)")
     trigger: Literal["tick", "frame"] = spec(
-        "tick", doc="tick: act on bearings at the next fixed-rate tick; frame: tick at once on a fresh camera frame "
+        "frame", doc="tick: act on bearings at the next fixed-rate tick; frame: tick at once on a fresh camera frame "
                     "(at most one tick per 1/rate_hz slot, and one per slot at the latest)")
 
     def controller_gains(self, limits: Limits) -> dict:

@@ -23,7 +23,7 @@ control:
   leader_kp: 1.0               # 1/s: leader feedback on its reference position (and of every hold)
   leader_setpoint: position    # position: PX4's position hold on the reference | velocity: v0 + leader_kp (p_ref - p)
   min_neighbours: 2            # fewer valid bearings than this for timeouts.bearing_loss_s -> hold
-  trigger: tick                # tick: bearings wait for the next tick | frame: tick at once on a fresh frame (same rate bound)
+  trigger: frame               # frame: tick at once on a fresh camera frame (same rate bound) | tick: bearings wait for the next tick
 
 limits:                        # applied to every setpoint (safety envelope)
   max_speed: 3.0               # m/s, vector norm
