@@ -217,3 +217,20 @@ async def test_both_backends_implement_the_one_vehicle_interface():
     finally:
         await v.aclose()
     assert v.link.closed  # it owned its link
+
+
+@pytest.mark.parametrize("q", [(math.nan, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0, 0.0), (math.inf, 0.0, 0.0, 0.0)])
+def test_unusable_attitude_never_enters_the_history(q):
+    """A non-finite or degenerate ATTITUDE_QUATERNION (one decode: core.rotation.attitude_of) is
+    counted and refused; the last good attitude stays the one bearings are rotated with."""
+    st = px4.VehicleState(sysid=1)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    good = mav.attitude_quaternion_encode(0, *quat_yaw(0.3), 0, 0, 0)
+    good._rx_time = 100.0
+    st.update(good)
+    bad = mav.attitude_quaternion_encode(0, *q, 0, 0, 0)
+    bad._rx_time = 100.05
+    st.update(bad)
+    assert st.bad_attitudes == 1 and st.attitude_time == 100.0
+    assert np.all(np.isfinite(st.attitude)) and 2 * math.atan2(st.attitude[3], st.attitude[0]) == pytest.approx(0.3)
+    assert np.all(np.isfinite(st.attitude_history.at(100.05)))

@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from .link import MavlinkLink, rx_time, send_heartbeats
 from .signing import describe as describe_signing, rejections
-from ..core.rotation import AttitudeHistory, from_euler
+from ..core.rotation import AttitudeHistory, attitude_of
 
 log = logging.getLogger(__name__)
 
@@ -121,6 +121,7 @@ class VehicleState:
     position_time: float = float("nan")
     attitude: np.ndarray = field(default_factory=lambda: np.array([np.nan] * 4))  # w, x, y, z
     attitude_time: float = float("nan")
+    bad_attitudes: int = 0  # non-finite or degenerate attitudes refused
     attitude_history: AttitudeHistory = field(default_factory=lambda: AttitudeHistory(maxlen=512, tolerance_s=0.1))
     global_position: tuple | None = None  # (lat deg, lon deg, alt m AMSL, relative alt m)
     global_velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # NED m/s
@@ -165,15 +166,16 @@ class VehicleState:
             self.position = np.array([msg.x, msg.y, msg.z])
             self.velocity = np.array([msg.vx, msg.vy, msg.vz])
             self.position_time = t
-        elif name == "ATTITUDE_QUATERNION":
-            self.attitude = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-            self.attitude_time = self._quaternion_time = t
-            self.attitude_history.add(t, self.attitude)
-        elif name == "ATTITUDE" and not t - self._quaternion_time < 0.5:
-            # only when no ATTITUDE_QUATERNION is coming (PX4 sends both)
-            self.attitude = from_euler(msg.roll, msg.pitch, msg.yaw)
-            self.attitude_time = t
-            self.attitude_history.add(t, self.attitude)
+        elif name == "ATTITUDE_QUATERNION" or (name == "ATTITUDE" and not t - self._quaternion_time < 0.5):
+            # ATTITUDE only when no ATTITUDE_QUATERNION is coming (PX4 sends both)
+            q = attitude_of(name, msg)
+            if q is None:  # non-finite or degenerate: never enters the attitude history
+                self.bad_attitudes += 1
+            else:
+                self.attitude, self.attitude_time = q, t
+                if name == "ATTITUDE_QUATERNION":
+                    self._quaternion_time = t
+                self.attitude_history.add(t, q)
         elif name == "GLOBAL_POSITION_INT":
             self.global_position = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.relative_alt * 1e-3)
             self.global_velocity = np.array([msg.vx, msg.vy, msg.vz]) * 0.01
