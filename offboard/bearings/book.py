@@ -9,7 +9,6 @@ measurement is counted under one reason code (``DROP_REASONS``; see docs/bearing
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -153,25 +152,20 @@ class BearingBook:
 
         accepted = 0
         if keep:
-            # a frame holds a few bearings: plain floats per bearing (numpy's per-call overhead
-            # was 10x the arithmetic), one attitude lookup for the frame's FRD ones
+            # one frame's bearings as one array: one attitude lookup, one rotation, one normalisation
             ts = [float(m.timestamp) for _, m in keep]
-            g = [np.asarray(m.vector, float).tolist() for _, m in keep]
-            ok = [True] * len(keep)
-            body = [r for r, (_, m) in enumerate(keep) if m.frame == "frd"]
-            if body:
+            g = np.array([m.vector for _, m in keep], float).reshape(-1, 3)
+            ok = np.ones(len(keep), bool)
+            body = np.array([m.frame == "frd" for _, m in keep])
+            if body.any():
                 if attitude is None:
-                    q, known = [att.IDENTITY.tolist()] * len(body), [False] * len(body)
+                    ok[body] = False
                 else:
-                    qa, ka = attitude.at_many([ts[r] for r in body])
-                    q, known = qa.tolist(), ka.tolist()
-                for r, qr, kr in zip(body, q, known):
-                    g[r] = att.rotate1(qr, g[r])
-                    ok[r] = kr
-            for r in range(len(keep)):  # within check()'s tolerance: make exactly unit
-                x, y, z = g[r]
-                n = math.sqrt(x * x + y * y + z * z)
-                g[r] = (x / n, y / n, z / n)
+                    q, known = attitude.at_many(np.asarray(ts)[body])
+                    g[body] = att.rotate(q, g[body])
+                    ok[body] = known
+            g /= np.linalg.norm(g, axis=1, keepdims=True)  # within check()'s tolerance: make exactly unit
+            g, ok = g.tolist(), ok.tolist()
             for r in range(len(keep)):
                 if not ok[r]:
                     drop("no_attitude", keep[r][1], f"no attitude at t = {ts[r]:.3f}")

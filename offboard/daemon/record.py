@@ -13,6 +13,7 @@ import numpy as np
 
 from ..core.metrics import convergence_time
 from ..flightlog import FlightLog, formation_header, versions
+from ..formation import bearing_error
 
 CONVERGENCE_THRESHOLD = 0.1  # own-edge bearing error that counts as "converged" (summary)
 EXIT_OK, EXIT_ERROR, EXIT_HANDSHAKE, EXIT_STOP_UNCONFIRMED, EXIT_LEFT_OFFBOARD = 0, 1, 3, 4, 5
@@ -68,7 +69,7 @@ class FlightRecord:
         self._to_log = np.array([pos[a] for a in edge_ids], dtype=int)
         self._pairs = list(enumerate(self._to_log.tolist()))  # (edge index, log column)
         self.g_star = g_star
-        self._g_star = np.asarray(g_star, float).reshape(-1, 3).tolist()
+        self._g_star_a = np.asarray(g_star, float).reshape(-1, 3)
         self.rate_hz = rate_hz
         self.event = ""  # transition reasons for the next row
         self._last_log_t = -1e9
@@ -84,13 +85,9 @@ class FlightRecord:
         """One tick: ``g`` (m, 3), ``valid`` (m,) in edge order; ``sp`` the setpoint sent or None;
         ``history`` (while flying) gets (t_mission, own bearing error, velocity error)."""
         gl, vl = np.asarray(g, float).reshape(-1, 3).tolist(), np.asarray(valid, bool).reshape(-1).tolist()
-        if any(vl):  # formation.bearing_error of the valid ones: sum of |g - g*|
-            err = 0.0
-            for (a, b, c), (x, y, z), ok in zip(gl, self._g_star, vl):
-                if ok:
-                    err += math.sqrt((a - x) * (a - x) + (b - y) * (b - y) + (c - z) * (c - z))
-        else:
-            err = math.nan
+        ok = np.asarray(valid, bool).reshape(-1)
+        # formation.bearing_error of the valid ones: sum of |g - g*|
+        err = float(bearing_error(np.asarray(g, float).reshape(-1, 3)[ok], self._g_star_a[ok])) if ok.any() else math.nan
         pl, vel, v0l = _l3(p), _l3(v), _l3(v0)
         dx, dy, dz = vel[0] - v0l[0], vel[1] - v0l[1], vel[2] - v0l[2]
         verr = math.sqrt(dx * dx + dy * dy + dz * dz)
