@@ -238,3 +238,27 @@ def test_gain_options_are_parsed_or_refused_with_the_option_named():
         parse_gains(SimpleNamespace(gain=["kw"]))
     with pytest.raises(DemoError, match="--gain kw=x"):
         parse_gains(SimpleNamespace(gain=["kw=x"]))
+
+
+def test_demo_configs_carry_a_floor_that_stops_a_sinking_follower(tmp_path):
+    """The demo's drone configs set a geofence floor FLOOR_ALTITUDE_M up; a follower commanded down
+    inside the band above it is slowed, and at the floor its downward velocity is gone."""
+    import argparse
+
+    from offboard.config import load_config
+    from offboard.core.setpoint import Setpoint
+    from offboard.demo import cli as demo_cli
+    from offboard.demo.setup import FLOOR_ALTITUDE_M, config_extra, resolve_formation, write_swarm_configs
+    from offboard.safety import Envelope
+
+    ap = argparse.ArgumentParser()
+    demo_cli.add_arguments(ap)
+    args = ap.parse_args([])
+    paths = write_swarm_configs(tmp_path, resolve_formation(args.formation), extra=config_extra(args))
+    follower = next(load_config(p) for p in paths if load_config(p).role == "follower")
+    assert follower.geofence.max[2] == -FLOOR_ALTITUDE_M
+    env = Envelope(follower.limits, follower.geofence)
+    down = Setpoint.vel(np.array([0.3, 0.0, 1.0]))
+    vz = [env.apply(down, np.array([0.0, 0.0, -alt]), np.zeros(3))[0].velocity[2]
+          for alt in (FLOOR_ALTITUDE_M + 3.0, FLOOR_ALTITUDE_M + 0.5, FLOOR_ALTITUDE_M)]
+    assert vz[0] == pytest.approx(1.0) and 0.0 < vz[1] < 1.0 and vz[2] <= 1e-9

@@ -41,6 +41,7 @@ PROFILE_REFERENCE = {
 DISTURBANCE_WIND_NED = (0.0, 2.0, 0.0)  # m/s steady wind for the disturbance scenario
 START_ALTITUDE_M = 5.0     # every daemon climbs here first (drone config start.altitude)
 LOWEST_ALTITUDE_M = 5.0    # a 3D formation flies with its lowest vehicle this high
+FLOOR_ALTITUDE_M = 1.5     # geofence floor of every daemon (its envelope slows descent from 1 m above)
 FOLLOWER_OFFSET_M = (2.0, 4.0)  # followers start this far (horizontally) from their target
 SPAWN_SPACING_M = 2.0
 LAUNCH_STAGGER_S = 0.4  # s between daemon launches (see default_lead)
@@ -158,9 +159,12 @@ def config_extra(args) -> dict:
     """Config sections the demo sets on top of the generator's defaults. The built-in simulator
     runs its telemetry and camera on its own clock, which slows down when the machine is
     overloaded (it re-bases rather than bursts); so bearings may be up to 1 s old (daemon default
-    0.5 s) and HEARTBEAT may pause up to 5 s (default 3 s) before a daemon calls the link lost."""
+    0.5 s) and HEARTBEAT may pause up to 5 s (default 3 s) before a daemon calls the link lost.
+    The geofence gets a floor FLOOR_ALTITUDE_M above each vehicle's home (default: the ground): a
+    formation mode that sinks (docs/results/demo_altitude.md) is stopped by the envelope, not the ground."""
     return {"start": {"altitude": START_ALTITUDE_M}, "bearings": {"max_age_s": BEARING_MAX_AGE_S},
-            "timeouts": {"link_loss_s": LINK_LOSS_S}, "log": {"rate_hz": LOG_RATE_HZ}}
+            "timeouts": {"link_loss_s": LINK_LOSS_S}, "log": {"rate_hz": LOG_RATE_HZ},
+            "geofence": {"max": [100.0, 100.0, -FLOOR_ALTITUDE_M]}}
 
 
 # ------------------------------------------------------------------------- the swarm's drone configs
