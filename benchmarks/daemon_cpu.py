@@ -24,6 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks._common import demo_swarm  # noqa: E402
+
 NAMES = {0: "HEARTBEAT", 1: "SYS_STATUS", 22: "PARAM_VALUE", 30: "ATTITUDE", 31: "ATTITUDE_QUATERNION",
          32: "LOCAL_POSITION_NED", 33: "GLOBAL_POSITION_INT", 77: "COMMAND_ACK", 148: "AUTOPILOT_VERSION",
          242: "HOME_POSITION", 245: "EXTENDED_SYS_STATE", 253: "STATUSTEXT"}
@@ -41,32 +46,17 @@ def _set(extra: dict, key: str, value: str) -> None:
 
 async def fly(formation: str, duration: float, overrides: list[str], profile: int | None = None,
               prof_path: Path | None = None) -> tuple[list[dict], list[dict]]:
-    from offboard.demo import cli as demo_cli
     from offboard.demo.processes import Swarm, proc_cpu_seconds
-    from offboard.demo.setup import (build_world, choose_port_offset, config_extra, leader_start_positions,
-                                     load_formation_file, reference_document, resolve_formation,
-                                     write_swarm_configs, PROFILE_REFERENCE)
     from offboard.core.ports import PortPlan
     from sim_bridge.server import SimBridge
 
-    ap = argparse.ArgumentParser()
-    demo_cli.add_arguments(ap)
-    args = ap.parse_args(["--formation", formation])
-    fpath = resolve_formation(args.formation)
-    f = load_formation_file(fpath)
-    f_ned = f.embed_3d().to_frame("ned")
-    offset = choose_port_offset(None, f_ned.n)
-    world, targets = build_world(f, f_ned, args)
-    out = Path(tempfile.mkdtemp(prefix="daemon_cpu_"))
-    extra = config_extra(args)
-    for kv in overrides:
-        key, _, value = kv.partition("=")
-        _set(extra, key, value)
-    cfgs = write_swarm_configs(out / "configs", fpath, port_offset=offset, law=args.law, setpoint=args.setpoint,
-                               reference=reference_document(PROFILE_REFERENCE[args.profile]),
-                               start_positions=leader_start_positions(f_ned, world, targets),
-                               log_dir=str(out / "logs"), extra=extra)
-    by_id = {int(p.stem.removeprefix("drone")): p for p in cfgs}
+    def apply_overrides(extra: dict) -> None:
+        for kv in overrides:
+            key, _, value = kv.partition("=")
+            _set(extra, key, value)
+
+    s = demo_swarm(formation, "daemon_cpu_", extra=apply_overrides)
+    args, f, f_ned, offset, world, out, by_id = s.args, s.f, s.f_ned, s.offset, s.world, s.out, s.by_id
     sim = SimBridge(f, world, PortPlan(offset), speed=1.0, seed=args.seed)
     await sim.start()
     swarm = Swarm(grace=5.0)

@@ -6,35 +6,21 @@ returns to OFFBOARD with its first setpoints, and it rejoins without a jump in i
 stops cleanly. The PX4 case is skipped, with the reason, where no PX4
 build ($PX4_SITL_BUILD or ../shared/px4-sitl/) or no private network namespace (root) is available."""
 
-import functools
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from offboard import px4_sitl
+from px4_env import px4_skip_reason
 
 ROOT = Path(__file__).resolve().parents[1]
 KILL = ROOT / "benchmarks" / "px4_sitl" / "kill.py"
 
 
-@functools.lru_cache(maxsize=None)
 def _px4_skip_reason():
-    why = px4_sitl.why_unavailable()
-    if why:
-        return why
-    if os.geteuid() != 0:
-        return "flying PX4 SITL in a private network namespace needs root (unshare CLONE_NEWNET)"
-    probe = subprocess.run([sys.executable, "-c", "from offboard import px4_sitl; px4_sitl.enter_private_network()"],
-                           capture_output=True, text=True, cwd=ROOT, timeout=30)
-    if probe.returncode != 0:
-        return f"cannot make a private network namespace here: {(probe.stderr.strip().splitlines() or ['?'])[-1]}"
-    if px4_sitl.free_first_index(1) is None:
-        return "no free PX4 instance index (/tmp/px4_lock-0..9 held by other PX4 processes)"
-    return None
+    return px4_skip_reason(1)
 
 
 def _fly(backend: str, out: Path) -> dict:

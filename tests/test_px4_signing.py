@@ -9,7 +9,6 @@ no PX4 build or no network namespace is available (as tests/test_px4_sitl_flight
 from __future__ import annotations
 
 import asyncio
-import functools
 import json
 import os
 import subprocess
@@ -25,22 +24,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from offboard import px4_sitl  # noqa: E402
+from px4_env import px4_skip_reason  # noqa: E402
 
 KEY = bytes(range(32))
 WRONG = bytes(range(1, 33))
 PARAM = "COM_OF_LOSS_T"  # harmless to change on the ground
 
 
-@functools.lru_cache(maxsize=None)
 def _skip_reason():
-    why = px4_sitl.why_unavailable()
-    if why:
-        return why
-    if os.geteuid() != 0:
-        return "running PX4 SITL in a private network namespace needs root (unshare CLONE_NEWNET)"
-    if px4_sitl.free_first_index(1) is None:
-        return "no free PX4 instance index (/tmp/px4_lock-0..9 held by other PX4 processes)"
-    return None
+    return px4_skip_reason(1, network_namespace=False)
 
 
 # ---------------------------------------------------------------- the probe (in the namespace)

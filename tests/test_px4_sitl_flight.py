@@ -3,9 +3,7 @@
 reason, where no PX4 build is available ($PX4_SITL_BUILD, or ../shared/px4-sitl/ beside the
 checkout) or a private network namespace cannot be made (needs root)."""
 
-import functools
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,26 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offboard import px4_sitl
+from px4_env import px4_skip_reason
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION_S = 35.0
 
 
-@functools.lru_cache(maxsize=None)
-def _skip_reason():  # probed once per session
-    why = px4_sitl.why_unavailable()
-    if why:
-        return why
-    if os.geteuid() != 0:
-        return "flying PX4 SITL in a private network namespace needs root (unshare CLONE_NEWNET)"
-    probe = subprocess.run([sys.executable, "-c", "from offboard import px4_sitl; px4_sitl.enter_private_network()"],
-                           capture_output=True, text=True, cwd=ROOT, timeout=30)
-    if probe.returncode != 0:
-        return f"cannot make a private network namespace here: {(probe.stderr.strip().splitlines() or ['?'])[-1]}"
-    if px4_sitl.free_first_index(3) is None:
-        return "no 3 free PX4 instance indices (/tmp/px4_lock-0..9 held by other PX4 processes)"
-    return None
+def _skip_reason():
+    return px4_skip_reason(3)
 
 
 @pytest.mark.timeout(300)
