@@ -371,7 +371,7 @@ def build_config(doc: LocatedYaml, base_dir: Path) -> DroneConfig:
                                           f"outside the geofence z range [{lo[2]:g}, {hi[2]:g}]")
     if cf.bearings.source == "sitl_camera":
         _check_url(doc, "bearings.gcs_url", cf.bearings.gcs_url)
-    security = _bearing_security(doc, cf.bearings, base_dir)
+    security = _bearing_security(doc, cf.bearings, base_dir) if cf.bearings.source == "udp" else None
     ref_cfg = cf.reference
     frame = ref_cfg.frame or f_file.frame
     ref = Reference(ref_cfg.profile, ref_cfg.velocity, ref_cfg.amplitude, ref_cfg.period_s)

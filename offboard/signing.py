@@ -19,6 +19,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from fastcrc.crc16 import mcrf4xx
+
 SIGNING_EPOCH = 1420070400  # MAVLink signing timestamps count 10 us units from 2015-01-01
 UNITS_PER_S = 100_000
 KEY_BYTES = 32
@@ -192,8 +194,6 @@ def rejections(signing) -> dict[str, int]:
 def sign_frame(frame: bytes, signing, crc_extra: int) -> bytes:
     """Sign one unsigned MAVLink 2 frame encoded elsewhere (same bytes as pymavlink would produce
     with ``signing``), advancing ``signing.timestamp`` as pymavlink does."""
-    from fastcrc.crc16 import mcrf4xx
-
     b = bytearray(frame[:-2])
     b[2] |= 0x01
     crc = mcrf4xx(bytes(b[1:]) + bytes((crc_extra,)))

@@ -9,6 +9,8 @@ import logging
 import signal
 import sys
 
+from offboard import signing
+
 log = logging.getLogger("sim_bridge.cli")
 
 
@@ -114,7 +116,7 @@ async def _main(args, load_world=None) -> int:
             w.result()
         print(f"sim_bridge: stopped at t={sim.t:.3f} s sim", flush=True)
         if key is not None:
-            tot = {r: sum(c[f"sig_{r}"] for c in sim.counters) for r in ("unsigned", "wrong_key", "replayed", "old")}
+            tot = {r: sum(c[f"sig_{r}"] for c in sim.counters) for r in signing.REASONS}
             print("sim_bridge: signing rejected " + ", ".join(f"{r} {n}" for r, n in tot.items()), flush=True)
     return 0
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import math
 
+from offboard.core.setpoint import MAV_FRAME_BODY_NED, MAV_FRAME_LOCAL_NED
 from sim_bridge import telemetry as tm
 from sim_bridge.commander import ACCEPTED, DENIED, FAILED, decode_setpoint
 from sim_bridge.links import AUTOPILOT_COMPONENT, Link
@@ -77,7 +78,7 @@ class Dispatcher:
         k = link.k
         v = sim.vehicles[k]
         key = None
-        if frame == 1:
+        if frame == MAV_FRAME_LOCAL_NED:
             key = (mask, x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate)
             if key == self.pushed_key[k] and v.mode == "OFFBOARD" and v.armed:
                 # the same setpoint again (MAVSDK re-sends every 50 ms): proof of life only,
@@ -85,7 +86,7 @@ class Dispatcher:
                 link.counters["setpoints"] += 1
                 v.on_setpoint(sim.t, v.last_setpoint, apply=False)
                 return
-        body = sim.body_to_ned(k) if frame == 8 else None
+        body = sim.body_to_ned(k) if frame == MAV_FRAME_BODY_NED else None
         sp = decode_setpoint(frame, mask, (x, y, z), (vx, vy, vz), (afx, afy, afz), yaw, yaw_rate, body)
         if isinstance(sp, str):
             link.counters["setpoints_ignored"] += 1

@@ -14,6 +14,7 @@ from collections import Counter
 
 import numpy as np
 
+from offboard import signing
 from offboard.core.ports import PortPlan
 from offboard.core.rotation import to_dcm
 from sim_bridge import telemetry as tm
@@ -70,8 +71,8 @@ class SimBridge:
         # estimate evaluation serves all messages due in that tick (<= 8 ms timing jitter)
         self._tele_every = max(1, int(round(physics_hz / 125.0)))
         self.peer_timeout_s = float(peer_timeout_s)
-        if signing_key is not None and len(signing_key) != 32:
-            raise ValueError(f"signing_key: must be 32 bytes, got {len(signing_key)}")
+        if signing_key is not None and len(signing_key) != signing.KEY_BYTES:
+            raise ValueError(f"signing_key: must be {signing.KEY_BYTES} bytes, got {len(signing_key)}")
         self.signing_key = signing_key  # MAVLink 2 signing of every vehicle link (docs/mavlink.md, Signing)
         self.signing_link_id = int(signing_link_id)
         self.host = host

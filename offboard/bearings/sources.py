@@ -303,7 +303,7 @@ class UdpBearingSource:
         """The feed of one drone config: its port, observer id, neighbours and the book's limits.
         ``security``: default ``cfg.bearing_security`` (the config's, key path absolute)."""
         b = cfg.bearings
-        sec = security or cfg.bearing_security
+        sec = security or cfg.bearing_security or BearingFeedSecurity(host=b.host)
         return cls(sec.host, b.port, observer_id=cfg.vehicle.id, neighbours=cfg.neighbours,
                    max_age_s=b.max_age_s, max_future_s=b.max_future_s, security=sec)
 

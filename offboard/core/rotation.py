@@ -236,12 +236,3 @@ def _slerp1(q0: list, q1: list, s: float) -> tuple:
     o = [w0 * a + w1 * b for a, b in zip(q0, q1)]
     norm = math.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2] + o[3] * o[3])
     return o[0] / norm, o[1] / norm, o[2] / norm, o[3] / norm
-
-
-def rotate1(q, v) -> tuple[float, float, float]:
-    """``rotate`` of one quaternion (w, x, y, z) and one vector as plain floats (the DCM of ``to_dcm``)."""
-    w, x, y, z = q
-    a, b, c = v
-    return ((1 - 2 * (y * y + z * z)) * a + 2 * (x * y - w * z) * b + 2 * (x * z + w * y) * c,
-            2 * (x * y + w * z) * a + (1 - 2 * (x * x + z * z)) * b + 2 * (y * z - w * x) * c,
-            2 * (x * z - w * y) * a + 2 * (y * z + w * x) * b + (1 - 2 * (x * x + y * y)) * c)

@@ -68,7 +68,6 @@ class FlightRecord:
         pos = {a: k for k, a in enumerate(log_ids)}
         self._to_log = np.array([pos[a] for a in edge_ids], dtype=int)
         self._pairs = list(enumerate(self._to_log.tolist()))  # (edge index, log column)
-        self.g_star = g_star
         self._g_star_a = np.asarray(g_star, float).reshape(-1, 3)
         self.rate_hz = rate_hz
         self.event = ""  # transition reasons for the next row

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..configfile import ConfigError
 from ..core.layout import lift
+from ..safety import Geofence
 from ..config import DroneConfig, config_from_dict
 from ..formation import Formation
 from ..formation_file import load_formation
@@ -124,7 +125,7 @@ def spawn_positions(f_ned: Formation, targets: np.ndarray, seed: int) -> np.ndar
 
 
 def build_world(formation: Formation, f_ned: Formation, args):
-    """The simulator world of the demo (sim_bridge.world.WorldConfig)."""
+    """The simulator world of the demo (sim_bridge.world_config.WorldConfig)."""
     from dataclasses import replace as dc_replace
 
     from sim_bridge.camera import CameraParams
@@ -164,7 +165,7 @@ def config_extra(args) -> dict:
     formation mode that sinks (docs/results/demo_altitude.md) is stopped by the envelope, not the ground."""
     return {"start": {"altitude": START_ALTITUDE_M}, "bearings": {"max_age_s": BEARING_MAX_AGE_S},
             "timeouts": {"link_loss_s": LINK_LOSS_S}, "log": {"rate_hz": LOG_RATE_HZ},
-            "geofence": {"max": [100.0, 100.0, -FLOOR_ALTITUDE_M]}}
+            "geofence": {"max": [*Geofence().max[:2], -FLOOR_ALTITUDE_M]}}
 
 
 # ------------------------------------------------------------------------- the swarm's drone configs

@@ -39,7 +39,6 @@ from ..core.plants import Plant, build_plant
 from ..formation import Formation, FormationError
 from ..formation_file import load_formation
 
-LAWS = ("ndo_backstepping", "bearing_pd")
 Integrator = Literal["rk4", "solve_ivp"]
 Alphadot = Literal["differentiated", "exact"]  # exact: the analytic alpha-dot from true states
 
