@@ -46,6 +46,14 @@ SHIFT = [[0, 0, 0], [0, 0, 0], [0.8, -0.6, 0], [-0.7, 0.9, 0]]
 VICTIM = 3  # index k of the follower whose daemon is killed (agent 4)
 
 
+def kill_left(*procs) -> None:
+    """Kill and reap the child processes a test left running (None: never started)."""
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.kill()
+            p.wait()
+
+
 def world_of(f):
     w = WorldConfig.default(f)
     return dataclasses.replace(w, spawn=tuple(map(tuple, w.spawn_ned + np.asarray(SHIFT, float))))
@@ -135,10 +143,7 @@ async def test_sigkill_failsafe_then_restart_rejoins_without_a_jump(port_plan, t
             out, err = await finish(proc2)
             results = await stop_all(stop, tasks)
         finally:
-            for p in (proc, proc2):
-                if p is not None and p.poll() is None:
-                    p.kill()
-                    p.wait()
+            kill_left(proc, proc2)
     print(f"SIGKILL: failsafe {failsafe_mode} {gap:.3f} s after the last setpoint "
           f"(COM_OF_LOSS_T {com_of_loss_t:g} s); kill at sim t {t_kill:.2f}")
     assert failsafe_mode == "HOLD"  # COM_OBL_RC_ACT = 5 -> Hold (PX4 facts)
@@ -165,9 +170,8 @@ async def test_sigkill_failsafe_then_restart_rejoins_without_a_jump(port_plan, t
     # continuous: the first command is the law's answer to the error built up while the vehicle held
     # (well under the limit, not a saturated jump) and the stream is smooth from its first tick
     assert to_state < 0.75 * limits.max_speed and to_before < 0.75 * limits.max_speed
-    assert steps.max() < 0.5, steps
     assert speed.max() < 0.9 * limits.max_speed  # no saturation spike
-    assert steps.max() < 0.3  # smooth from tick to tick
+    assert steps.max() < 0.3, steps  # smooth from tick to tick
 
 
 @pytest.mark.timeout(150)
@@ -244,10 +248,7 @@ async def test_camera_process_killed_and_restarted(port_plan, tmp_path):
             resumed = [d.sup.mode for d in fl]
             results = await stop_all(stop, tasks)
         finally:
-            for p in (cam, cam2):
-                if p is not None and p.poll() is None:
-                    p.kill()
-                    p.wait()
+            kill_left(cam, cam2)
     print(f"camera restart: followers moved {np.round(moved, 3).tolist()} m while holding")
     assert held_modes == ["OFFBOARD"] * len(followers)  # holding inside OFFBOARD, not a failsafe
     assert np.all(moved < 0.6), moved

@@ -4,6 +4,7 @@ frames from a verified peer's address still count as link health, and ``request_
 the built-in simulator."""
 
 import asyncio
+import math
 import os
 import socket
 
@@ -38,6 +39,7 @@ async def settle(link, n, timeout=2.0):
         if sum(link.rx_by_id.values()) >= n:
             return
         await asyncio.sleep(0.01)
+    assert sum(link.rx_by_id.values()) >= n, link.rx_by_id
 
 
 async def test_unused_ids_are_counted_and_skipped_used_ones_parsed(port_plan):
@@ -79,11 +81,11 @@ async def test_skipped_frames_count_as_health_only_from_a_verified_peer(port_pla
         dest = ("127.0.0.1", port_plan.client_offboard(0))
         stranger.sendto(frames(mav, "sys"), dest)  # sysid 1's unused frame from an address never verified
         await settle(link, 1)
-        assert v.state.rx_time != v.state.rx_time  # still NaN: not heard from
+        assert math.isnan(v.state.rx_time)  # not heard from
         good.sendto(frames(mav, "hb"), dest)
         await settle(link, 2)
         t_hb = v.state.rx_time
-        assert t_hb == t_hb
+        assert math.isfinite(t_hb) and t_hb > 0
         await asyncio.sleep(0.02)
         good.sendto(frames(mav, "sys"), dest)
         await settle(link, 3)

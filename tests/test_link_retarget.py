@@ -86,7 +86,7 @@ async def test_daemon_link_never_retargets_to_a_stranger(port_plan):
         stranger.sendto(position(forged, 99.0), dest)
         stranger.sendto(frame(forged, forged.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID,
                                                               0, 0, 4)), dest)  # sysid 1, but a GCS
-        await until(lambda: link.stats["datagrams"] >= 2)
+        assert await until(lambda: link.stats["datagrams"] >= 2)
         assert link.remote is None and 1 not in link.peers and link.stats["before_heartbeat"] == 2
         px4.sendto(autopilot_hb(real), dest)
         assert await until(lambda: link.remote == px4.getsockname())
@@ -97,7 +97,7 @@ async def test_daemon_link_never_retargets_to_a_stranger(port_plan):
         stranger.sendto(autopilot_hb(forged), dest)
         stranger.sendto(position(forged, 99.0), dest)
         px4.sendto(position(real, 1.0), dest)
-        await until(lambda: link.stats["datagrams"] >= 7)
+        assert await until(lambda: link.stats["datagrams"] >= 7)
         await asyncio.sleep(0.05)
         assert link.remote == px4.getsockname() and link.peers[1] == px4.getsockname()
         assert link.stats["retarget_refused"] == 2 and link.stats["retargets"] == 0
@@ -124,12 +124,12 @@ async def test_daemon_link_follows_its_autopilot_restarted_on_another_port(port_
         old.sendto(autopilot_hb(mav), dest)
         assert await until(lambda: link.remote == old_addr)
         new.sendto(autopilot_hb(mav), dest)  # the old address spoke 0 s ago: refused
-        await until(lambda: link.stats["retarget_refused"] == 1)
+        assert await until(lambda: link.stats["retarget_refused"] == 1)
         assert link.remote == old_addr
         old.close()  # the autopilot restarts on another port: its old address goes silent
         await asyncio.sleep(0.4)
         new.sendto(position(mav, 2.0), dest)  # only its HEARTBEAT may move the link
-        await until(lambda: link.stats["retarget_refused"] == 2)
+        assert await until(lambda: link.stats["retarget_refused"] == 2)
         assert link.remote == old_addr and link.stats["retargets"] == 0
         new.sendto(autopilot_hb(mav), dest)
         assert await until(lambda: link.remote == new.getsockname())
@@ -150,7 +150,7 @@ async def test_follow_keeps_an_autopilot_heard_before(port_plan):
     try:
         px4.sendto(autopilot_hb(mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)), dest)
         stranger.sendto(position(mavlink2.MAVLink(None, srcSystem=2, srcComponent=1), 0.0), dest)
-        await until(lambda: link.stats["datagrams"] >= 2)
+        assert await until(lambda: link.stats["datagrams"] >= 2)
         assert link.remote == stranger.getsockname()  # nobody followed yet: the last sender
         MavlinkVehicle(link, 1)
         assert link.remote == px4.getsockname() and link.peers[1] == px4.getsockname()

@@ -24,7 +24,7 @@ from offboard import signing  # noqa: E402
 from offboard.formation_file import load_formation  # noqa: E402
 from offboard.mavlink import setpoints as sps  # noqa: E402
 from offboard.mavlink.link import MavlinkLink, _MAVLink  # noqa: E402
-from offboard.mavlink.px4 import MavlinkVehicle  # noqa: E402
+from offboard.mavlink.px4 import MavlinkVehicle, ParamError  # noqa: E402
 from offboard.mavlink.signing import LinkSigning, main as signing_main, setup_signing  # noqa: E402
 
 KEY = bytes(range(32))
@@ -241,7 +241,7 @@ async def test_attacks_on_the_daemon_port_are_rejected_and_counted(signed_sim, p
         st = v.link.stats
         assert st["sig_unsigned"] == 50 and st["sig_wrong_key"] == 50 and st["sig_replayed"] == 50, st
         assert v.state.mode == "HOLD" and not v.state.armed  # never believed
-        assert v.link.remote[1] == port_plan.vehicle_offboard(k) if v.link.remote else True
+        assert v.link.remote is not None and v.link.remote[1] == port_plan.vehicle_offboard(k)
         assert await v.get_param("MAV_SYS_ID") == k + 1  # the link to the real vehicle still works
     finally:
         a_none.close()
@@ -280,7 +280,7 @@ async def test_restart_keeps_timestamps_increasing(signed_sim, port_plan, tmp_pa
 
     v = await signed_vehicle(port_plan, k, None, url=url)  # the same restart without the store: the clock only
     try:
-        with pytest.raises(Exception):
+        with pytest.raises(ParamError, match="no PARAM_VALUE for MAV_SYS_ID"):
             await v.get_param("MAV_SYS_ID", timeout=0.3, retries=2)
         assert sim_rejections(sim, k)["replayed"] >= 3
     finally:
@@ -295,7 +295,7 @@ async def test_unsigned_client_gets_nothing_done_but_signed_telemetry(signed_sim
     v = MavlinkVehicle(link, k + 1)
     try:
         await v.wait_heartbeat(3.0)
-        with pytest.raises(Exception):
+        with pytest.raises(ParamError, match="no PARAM_VALUE for MAV_SYS_ID"):
             await v.get_param("MAV_SYS_ID", timeout=0.3, retries=2)
         assert sim_rejections(sim, k)["unsigned"] >= 2
     finally:

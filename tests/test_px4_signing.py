@@ -32,7 +32,7 @@ PARAM = "COM_OF_LOSS_T"  # harmless to change on the ground
 
 
 def _skip_reason():
-    return px4_skip_reason(1, network_namespace=False)
+    return px4_skip_reason(1)
 
 
 # ---------------------------------------------------------------- the probe (in the namespace)
