@@ -1,6 +1,7 @@
 """What the benchmark scripts share: resident memory from /proc; one daemon run in this process
 while a snapshot of its counters is written to a JSON file every 0.25 s (the parent reads it);
-stopping daemon processes; the demo's world and swarm configs for a formation."""
+stopping daemon processes; starting dumping daemons and waiting until they fly; the demo's world
+and swarm configs for a formation."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import asyncio
 import json
 import os
 import signal
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -100,3 +103,40 @@ def demo_swarm(formation: str, prefix: str, extra=None) -> SimpleNamespace:
     by_id = {int(p.stem.removeprefix("drone")): p for p in cfgs}
     return SimpleNamespace(args=args, fpath=fpath, f=f, f_ned=f_ned, offset=offset, world=world, targets=targets,
                            out=out, by_id=by_id)
+
+
+class DumpedCounters:
+    """Reads the counters a daemon process dumps (``run_dumping``) and takes differences."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def read(self) -> dict:
+        for _ in range(50):
+            try:
+                return json.loads(self.path.read_text())
+            except (OSError, ValueError):
+                time.sleep(0.02)
+        raise RuntimeError(f"no counters in {self.path}")
+
+
+async def start_dumping_daemons(script: str, docs: list[dict], tmp: Path, start_at: float, duration: float,
+                                procs: list, sim, cwd) -> list[DumpedCounters]:
+    """One ``script --daemon DOC STATS START DURATION`` process per drone document (appended to
+    ``procs`` as they start, so the caller's cleanup sees them); returns their counter readers once
+    every vehicle of ``sim`` is in OFFBOARD above 4 m (RuntimeError after 90 s)."""
+    import numpy as np
+
+    stats = []
+    for k, doc in enumerate(docs):
+        dp, sp = tmp / f"drone{k}.json", tmp / f"stats{k}.json"
+        dp.write_text(json.dumps(doc))
+        procs.append(subprocess.Popen([sys.executable, script, "--daemon", str(dp), str(sp), str(start_at),
+                                       f"{duration:g}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                      cwd=cwd, env={**os.environ, "PYTHONUNBUFFERED": "1"}))
+        stats.append(DumpedCounters(sp))
+    flying = await sim.wait_for(lambda: all(sim.mode(k) == "OFFBOARD" for k in range(sim.n))
+                                and bool(np.all(-sim.fleet.pos[:, 2] > 4.0)), 90.0)
+    if not flying:
+        raise RuntimeError(f"not all flying: modes {[sim.mode(k) for k in range(sim.n)]}")
+    return stats

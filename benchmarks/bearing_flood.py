@@ -43,7 +43,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import rss_mb, run_dumping, stop_daemons  # noqa: E402
+from benchmarks._common import rss_mb, run_dumping, start_dumping_daemons, stop_daemons  # noqa: E402
 
 SQUARE = ROOT / "configs" / "drones" / "px4-sitl" / "square.yaml"
 CAMERA_HZ = 30.0
@@ -207,21 +207,6 @@ def motion(samples: np.ndarray) -> dict:
             "path_m": float(np.linalg.norm(np.diff(samples, axis=0), axis=1).sum())}
 
 
-class _Stats:
-    """Reads the counters a daemon process dumps (``--daemon``) and takes differences."""
-
-    def __init__(self, path: Path):
-        self.path = path
-
-    def read(self) -> dict:
-        for _ in range(50):
-            try:
-                return json.loads(self.path.read_text())
-            except (OSError, ValueError):
-                time.sleep(0.02)
-        raise RuntimeError(f"no counters in {self.path}")
-
-
 def _delta(a: dict, b: dict) -> dict:
     return {k: v - a.get(k, 0) for k, v in b.items() if v - a.get(k, 0)}
 
@@ -299,7 +284,7 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
     out: dict = {"datagrams": n, "rate_x": rate_x, "flood_rate": rate, "window_s": window}
     start_at = time.time() + 15.0
     duration = 3600.0  # stopped by SIGINT at the end (a lagging simulator must not outlast it)
-    procs, stats = [], []
+    procs: list = []
     async with SimBridge(f, world, plan, physics_hz=PHYSICS_HZ, seed=seed) as sim:
         # count the real camera's datagrams to the follower where the simulator sends them
         real_log = [(time.time(), 0)]  # (UNIX time, cumulative datagrams), appended on change
@@ -317,17 +302,7 @@ async def fly(n: int, rate_x: float, settle: float, seed: int = 1, log_dir: str 
             return next((c for tt, c in reversed(real_log) if tt <= t), 0)
 
         try:
-            for k, doc in enumerate(docs):
-                dp, sp = tmp / f"drone{k}.json", tmp / f"stats{k}.json"
-                dp.write_text(json.dumps(doc))
-                procs.append(subprocess.Popen([sys.executable, __file__, "--daemon", str(dp), str(sp), str(start_at),
-                                               str(duration)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                              text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"}))
-                stats.append(_Stats(sp))
-            flying = await sim.wait_for(lambda: all(sim.mode(k) == "OFFBOARD" for k in range(sim.n))
-                                        and bool(np.all(-sim.fleet.pos[:, 2] > 4.0)), 90.0)
-            if not flying:
-                raise RuntimeError(f"not all flying: modes {[sim.mode(k) for k in range(sim.n)]}")
+            stats = await start_dumping_daemons(__file__, docs, tmp, start_at, duration, procs, sim, ROOT)
             progress(f"flying; settling {settle:.0f} s, then calm {window:.1f} s and flood {window:.1f} s")
             await asyncio.sleep(settle)
             fs = stats[FOLLOWER]

@@ -40,8 +40,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import proc_rss_mb, rss_mb, run_dumping, stop_daemons  # noqa: E402
-from benchmarks.bearing_flood import PHYSICS_HZ, RATE_HZ, SQUARE, _Stats  # noqa: E402
+from benchmarks._common import proc_rss_mb, rss_mb, run_dumping, start_dumping_daemons, stop_daemons  # noqa: E402
+from benchmarks.bearing_flood import PHYSICS_HZ, RATE_HZ, SQUARE  # noqa: E402
 
 FOLLOWER = 2  # index k of the fuzzed follower (agent 3, sysid 3)
 FOREIGN = 200
@@ -239,7 +239,7 @@ async def fly(n: int, rate: float, settle: float, seed: int = 1, log_dir: str | 
     fn = f.embed_3d().to_frame("ned")
     window = n / rate
     out: dict = {"datagrams": n, "rate": rate, "window_s": window, "port_offset": plan.offset}
-    start_at, procs, stats = time.time() + 15.0, [], []
+    start_at, procs = time.time() + 15.0, []
     async with SimBridge(f, world, plan, physics_hz=PHYSICS_HZ, seed=seed) as sim:
         def truth_error() -> float:
             g, _ = bearings(sim.fleet.pos, fn.edges)
@@ -248,17 +248,7 @@ async def fly(n: int, rate: float, settle: float, seed: int = 1, log_dir: str | 
         def sim_counters() -> list[dict]:
             return [dict(c) for c in sim.counters]
         try:
-            for k, doc in enumerate(docs):
-                dp, sp = tmp / f"drone{k}.json", tmp / f"stats{k}.json"
-                dp.write_text(json.dumps(doc))
-                procs.append(subprocess.Popen([sys.executable, __file__, "--daemon", str(dp), str(sp), str(start_at),
-                                               "3600"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                              cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"}))
-                stats.append(_Stats(sp))
-            flying = await sim.wait_for(lambda: all(sim.mode(k) == "OFFBOARD" for k in range(sim.n))
-                                        and bool(np.all(-sim.fleet.pos[:, 2] > 4.0)), 90.0)
-            if not flying:
-                raise RuntimeError(f"not all flying: modes {[sim.mode(k) for k in range(sim.n)]}")
+            stats = await start_dumping_daemons(__file__, docs, tmp, start_at, 3600.0, procs, sim, ROOT)
             progress(f"flying; settling {settle:.0f} s, then calm {window:.1f} s and fuzz {window:.1f} s")
             await asyncio.sleep(settle)
             fs = stats[FOLLOWER]
