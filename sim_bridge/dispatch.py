@@ -10,7 +10,7 @@ import math
 from offboard.core.setpoint import MAV_FRAME_BODY_NED, MAV_FRAME_LOCAL_NED
 from sim_bridge import telemetry as tm
 from sim_bridge.commander import ACCEPTED, DENIED, FAILED, decode_setpoint
-from sim_bridge.links import AUTOPILOT_COMPONENT, Link
+from sim_bridge.links import Link, addressed
 
 log = logging.getLogger("sim_bridge.dispatch")
 
@@ -33,8 +33,7 @@ class Dispatcher:
         self.handling_key: tuple | None = None  # the fields of the setpoint being handled now
 
     def for_me(self, link: Link, target_system: int, target_component: int, broadcast_ok: bool) -> bool:
-        ok_sys = target_system == link.k + 1 or (broadcast_ok and target_system == 0)
-        if ok_sys and target_component in (0, AUTOPILOT_COMPONENT):
+        if addressed(link.k, target_system, target_component, broadcast_ok):
             return True
         link.counters["wrong_target"] += 1
         return False

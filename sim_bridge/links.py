@@ -33,6 +33,13 @@ OFFBOARD_LINK, GCS_LINK = 0, 1
 MAX_DATAGRAM = 1400  # bytes of MAVLink frames batched into one telemetry datagram (below a 1500 MTU)
 CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mavlink2.mavlink_map.items()}
 _CLIENT_TYPES = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
+BROADCAST_OK = ("COMMAND_LONG", "COMMAND_INT")  # the messages PX4 also takes with target_system 0
+
+
+def addressed(k: int, target_system: int, target_component: int, broadcast_ok: bool) -> bool:
+    """Whether a frame with these targets is for vehicle index ``k`` (system id k + 1)."""
+    return ((target_system == k + 1 or (broadcast_ok and target_system == 0))
+            and target_component in (0, AUTOPILOT_COMPONENT))
 
 
 class _VerifyingMAVLink(mavlink2.MAVLink):
@@ -95,7 +102,7 @@ class Link(asyncio.DatagramProtocol):
             if fast is not None:  # the hot path: one valid setpoint frame, decoded without pymavlink
                 f = fast[2]
                 self.counters["frames"] += 1
-                self._follow(addr, f[13] == self.k + 1 and f[14] in (0, AUTOPILOT_COMPONENT))
+                self._follow(addr, addressed(self.k, f[13], f[14], False))
                 try:
                     self.dispatcher.handle_setpoint(self, f[13], f[14], f[15], f[12], f[1], f[2], f[3], f[4],
                                                     f[5], f[6], f[7], f[8], f[9], f[10], f[11])
@@ -144,7 +151,7 @@ class Link(asyncio.DatagramProtocol):
         """A frame a client of this vehicle sends: addressed to it, or a client's HEARTBEAT."""
         target = getattr(m, "target_system", None)
         if target is not None:
-            return target == self.k + 1 and getattr(m, "target_component", 0) in (0, AUTOPILOT_COMPONENT)
+            return addressed(self.k, target, getattr(m, "target_component", 0), m.get_type() in BROADCAST_OK)
         return m.get_type() == "HEARTBEAT" and (m.type in _CLIENT_TYPES
                                                 or m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID)
 

@@ -200,6 +200,14 @@ async def test_simulator_follows_only_a_client_addressing_the_vehicle(port_plan)
             # a frame addressed to vehicle 1 is a client of it (as PX4, which has no more to go on)
             stranger.sendto(frame(bad, bad.command_long_encode(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)), vehicle)
             assert await until(lambda: link.peer == stranger.getsockname())
+            # a broadcast command (target_system 0, which the dispatcher takes as PX4 does) is a client
+            # too: its COMMAND_ACK goes back to its sender
+            caster = udp()
+            caster.sendto(frame(bad, bad.command_long_encode(0, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)), vehicle)
+            assert await until(lambda: link.peer == caster.getsockname())
+            got: list[int] = []
+            assert await until(lambda: got.extend(received(caster)) or mavlink2.MAVLINK_MSG_ID_COMMAND_ACK in got)
+            caster.close()
             # the GCS link: a GCS HEARTBEAT from anywhere is a GCS (QGroundControl sends one first)
             gm = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
             gcs.sendto(frame(gm, gm.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 4)),

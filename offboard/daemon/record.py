@@ -83,10 +83,9 @@ class FlightRecord:
             history: list | None = None, force: bool = False) -> None:
         """One tick: ``g`` (m, 3), ``valid`` (m,) in edge order; ``sp`` the setpoint sent or None;
         ``history`` (while flying) gets (t_mission, own bearing error, velocity error)."""
-        gl, vl = np.asarray(g, float).reshape(-1, 3).tolist(), np.asarray(valid, bool).reshape(-1).tolist()
-        ok = np.asarray(valid, bool).reshape(-1)
+        ga, ok = np.asarray(g, float).reshape(-1, 3), np.asarray(valid, bool).reshape(-1)
         # formation.bearing_error of the valid ones: sum of |g - g*|
-        err = float(bearing_error(np.asarray(g, float).reshape(-1, 3)[ok], self._g_star_a[ok])) if ok.any() else math.nan
+        err = float(bearing_error(ga[ok], self._g_star_a[ok])) if ok.any() else math.nan
         pl, vel, v0l = _l3(p), _l3(v), _l3(v0)
         dx, dy, dz = vel[0] - v0l[0], vel[1] - v0l[1], vel[2] - v0l[2]
         verr = math.sqrt(dx * dx + dy * dy + dz * dz)
@@ -96,6 +95,7 @@ class FlightRecord:
         if not (self.rate_hz is None or force or event or now - self._last_log_t >= 1.0 / self.rate_hz):
             return
         self._last_log_t = now
+        gl, vl = ga.tolist(), ok.tolist()
         k = len(self.flog.neighbours)
         gb, vb = [_ZERO3] * k, [False] * k
         for e, r in self._pairs:

@@ -19,7 +19,6 @@ from collections.abc import AsyncIterator, Iterable
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .. import signing as _signing
-from ..signing import SIGNING_EPOCH, signing_timestamp  # noqa: F401
 from .url import Endpoint, parse_url
 
 log = logging.getLogger(__name__)
@@ -29,6 +28,12 @@ QUEUE_SIZE = 512
 # restarted on another port); while it speaks, a frame with its sysid from elsewhere is refused.
 RETARGET_SILENCE_S = 2.0
 _NOT_AUTOPILOT_TYPES = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
+
+
+def is_autopilot_heartbeat(m) -> bool:
+    """A HEARTBEAT an autopilot sends (not a ground station's or a companion's)."""
+    return (m.get_type() == "HEARTBEAT" and m.type not in _NOT_AUTOPILOT_TYPES
+            and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID)
 
 
 def rx_time(msg) -> float:
@@ -404,7 +409,7 @@ class MavlinkLink:
             good += 1
             self._stats["rx"] += 1
             m._rx_time = now
-            if name == "HEARTBEAT" and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
+            if name == "HEARTBEAT" and is_autopilot_heartbeat(m):
                 self.autopilots[m.get_srcSystem()] = now
             for fn in self._listeners:
                 try:
@@ -426,8 +431,7 @@ class MavlinkLink:
         (the frame is dropped and counted)."""
         src = m.get_srcSystem()
         udpin = self.endpoint.scheme == "udpin"
-        autopilot_hb = (name == "HEARTBEAT" and m.type not in _NOT_AUTOPILOT_TYPES
-                        and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID)
+        autopilot_hb = name == "HEARTBEAT" and is_autopilot_heartbeat(m)
         if autopilot_hb:
             self._autopilot_addr[src] = (addr, m.get_srcComponent())
         want = self.followed.get(src)

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from .setpoints import SetpointError, SetpointSender, vec3
+from .setpoints import SetpointError, SetpointSender, checked, vec3
 
 log = logging.getLogger(__name__)
 
@@ -414,6 +414,7 @@ class MavsdkSender(SetpointSender):
         self._wake = asyncio.Event()
 
     def _deliver(self, sp) -> None:
+        checked(sp)
         if sp.kind != "velocity":
             raise SetpointError(f"MAVSDK backend: only velocity setpoints, not {sp.kind}")
         self._slot = sp.velocity

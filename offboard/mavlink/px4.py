@@ -22,7 +22,7 @@ import numpy as np
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from .link import MavlinkLink, rx_time, send_heartbeats
+from .link import MavlinkLink, is_autopilot_heartbeat, rx_time, send_heartbeats
 from .signing import describe as describe_signing, rejections
 from ..core.rotation import AttitudeHistory, attitude_of
 
@@ -213,7 +213,6 @@ USED_MESSAGES = (mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_PARA
 # ATTITUDE goes off only when ATTITUDE_QUATERNION is requested and accepted.
 STREAM_RATES = {mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 0.0, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.0}
 
-_AUTOPILOT_TYPES_IGNORED = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
 
 
 class MavlinkVehicle:
@@ -376,8 +375,7 @@ class MavlinkVehicle:
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
         name = msg.get_type()
         if src != self.target_system:
-            if name == "HEARTBEAT" and comp == self.target_component and msg.type not in _AUTOPILOT_TYPES_IGNORED \
-                    and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
+            if comp == self.target_component and is_autopilot_heartbeat(msg):
                 self.other_autopilots.add(src)  # another vehicle on this link (shared port, or misconfigured)
             return
         if name == "HEARTBEAT" and comp != self.target_component:

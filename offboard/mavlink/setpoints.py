@@ -49,11 +49,18 @@ def type_mask(sp: Setpoint) -> int:
     return mask
 
 
+def _validated(sp: Setpoint) -> tuple[tuple | None, int]:
+    """(the nine vector components or None for an unusual but valid ``sp``, its PX4 type mask);
+    SetpointError if ``sp`` may not be sent (non-finite, unknown frame, no PX4 mask)."""
+    vec = _plainly_sendable(sp)
+    if vec is None:
+        sp.check()  # names the problem (or passes an unusual but valid one)
+    return vec, type_mask(sp)
+
+
 def checked(sp: Setpoint) -> Setpoint:
     """``sp`` if it may be sent (finite, known frame, a PX4 mask exists); SetpointError otherwise."""
-    if _plainly_sendable(sp) is None:
-        sp.check()  # names the problem (or passes an unusual but valid one)
-    type_mask(sp)
+    _validated(sp)
     return sp
 
 
@@ -126,14 +133,13 @@ def position_velocity(p, v, yaw: float | None = None) -> Setpoint:
 def send_setpoint(vehicle, sp: Setpoint) -> None:
     """Encode ``sp`` for ``vehicle`` (a MavlinkVehicle) and send it once (checked here again:
     nothing non-finite is encoded; packed from the precompiled layout, ``setpoint_frame``)."""
-    checked(sp)
-    vec = _plainly_sendable(sp)
+    vec, mask = _validated(sp)
     if vec is None:  # valid but unusual (e.g. a list for a vector): pymavlink's encoder
         vehicle.send(encode(sp, vehicle.link.mav, vehicle.target_system, vehicle.target_component,
                             vehicle.time_boot_ms()))
         return
     vehicle.send(PackedSetpoint(vehicle.time_boot_ms() & 0xFFFFFFFF, vehicle.target_system, vehicle.target_component,
-                                FRAMES[sp.frame], type_mask(sp), *vec, sp.yaw or 0.0, sp.yaw_rate or 0.0))
+                                FRAMES[sp.frame], mask, *vec, sp.yaw or 0.0, sp.yaw_rate or 0.0))
 
 
 class SetpointSender:
@@ -169,8 +175,7 @@ class SetpointSender:
             self.counts["stale"] += 1
             return False
         try:
-            checked(sp)
-            self._deliver(sp)
+            self._deliver(sp)  # validates it (send_setpoint; the MAVSDK backend: checked)
         except SetpointError:
             self.counts["invalid"] += 1
             raise
@@ -179,7 +184,7 @@ class SetpointSender:
         return True
 
     def _deliver(self, sp: Setpoint) -> None:
-        """Put a checked, fresh setpoint on the wire (the MAVSDK backend overrides this)."""
+        """Validate a fresh setpoint and put it on the wire (the MAVSDK backend overrides this)."""
         send_setpoint(self.vehicle, sp)
 
     def send_velocity(self, v, yaw: float | None = None, now: float | None = None) -> bool:
