@@ -151,8 +151,8 @@ async def test_acceleration_bearing_pd_and_sinusoid_reference(port_plan, tmp_pat
 
     assert modes == ["HOLD"] * f.n
     assert e_ready is not None and e_ready > 1.0
-    # shrinks to well under half the error at take-off. Measured on a quiet machine, 9 runs: e_end
-    # 1.20-1.24 while e_ready varied 3.6-3.9 (the spawn), so a third of e_ready was a coin flip
+    # shrinks to well under half the error at take-off. Measured, 8 runs: e_end 1.20-1.24, while
+    # e_ready was 3.6 and 3.9 in the two runs that printed it, so a third of e_ready was a coin flip
     assert e_end < PENTAGON_MOVING_BOUND and e_end < e_ready / 2.5
     for a, e in per_follower.items():
         assert e < PER_EDGE_BOUND * at_start[a][1], (a, FOLLOWER_MODES[a], e, at_start[a])
