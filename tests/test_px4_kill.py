@@ -48,9 +48,12 @@ def _check(res: dict) -> None:
     # PX4's offboard loss is a mode fallback: the user's OFFBOARD comes back by itself with the first
     # setpoints (PX4: 40-70 ms), before the daemon's handshake asks for it (after 1.2 s of stream)
     assert rejoin["first_setpoint_to_offboard_s"] < 0.6, rejoin
-    assert rejoin["first_position_target_to_last_before_kill_m"] < 0.3, rejoin
-    assert rejoin["first_position_target_to_vehicle_m"] < 1.5, rejoin  # where PX4 held it
-    assert rejoin["largest_position_target_step_m"] < 0.3, rejoin
+    if rejoin["first_position_target_to_last_before_kill_m"] is not None:
+        assert rejoin["first_position_target_to_last_before_kill_m"] < 0.3, rejoin
+        assert rejoin["first_position_target_to_vehicle_m"] < 1.5, rejoin  # where PX4 held it
+        assert rejoin["largest_position_target_step_m"] < 0.3, rejoin
+    else:  # drifted out of the leader's 2 m position band during the hold: its velocity law brings it back
+        assert rejoin["largest_velocity_step_mps"] is not None and rejoin["largest_velocity_step_mps"] < 0.5, rejoin
     assert rejoin["max_speed_setpoint_mps"] < 2.0, rejoin  # no saturated jump (limit 3 m/s)
     assert res["stop"]["exit_code"] == 0 and res["stop"]["final_mode"] == "HOLD", res["stop"]
 
