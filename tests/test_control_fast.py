@@ -87,7 +87,8 @@ def script(edges: EdgeSet, n: int, seed: int):
             v_in[rng.integers(3)] = np.nan
         v0 = np.array([0.5 * np.sin(0.01 * k), 0.3, 0.0])
         v0_dot = np.array([0.005 * np.cos(0.01 * k), 0.0, 0.0])
-        dt = 0.02 * rng.uniform(0.5, 2.0) if k % 40 else 0.02
+        base = (0.02, 0.01, 0.04)[(k // 500) % 3]  # lasting changes of rate: the filter re-designs
+        dt = base * rng.uniform(0.5, 2.0) if k % 40 else base
         yield "step", (dt, g, (valid & ~hold) if k % 97 else None, v_in[None], v0[None], v0_dot[None],
                        age if k % 89 else None)
 
@@ -170,16 +171,17 @@ def test_errors_as_numpy():
         make_fast_controller("ndo_px4", edges, {"k9": 1.0})
 
 
-def test_butterworth_designs_bounded_over_jittered_dt():
-    """The daemon's measured dt never repeats: the numpy ndo_backstepping's design cache must not
-    grow with the flight (it did: one entry per tick)."""
+def test_butterworth_designs_bounded_over_rate_changes():
+    """A filter whose rate keeps changing (100 rates, each long enough to re-design) keeps at most
+    MAX_DESIGNS designs."""
     from offboard.control.filters import MAX_DESIGNS
 
     edges = cube_edges(8)
     ref = make_controller("ndo_backstepping", edges, daemon_gains("ndo_backstepping", {}))
     z = np.zeros((1, 3))
-    for k in range(3 * MAX_DESIGNS):
-        ref.step(0.02 + 1e-5 * k, edges.g_star, None, z, z, z)
+    for rate in range(100):
+        for _ in range(150):
+            ref.step(0.05 + 1e-3 * rate if rate % 2 else 0.02, edges.g_star, None, z, z, z)
     assert len(ref.filter._designs) == MAX_DESIGNS
 
 

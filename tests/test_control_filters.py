@@ -62,3 +62,30 @@ def test_daemon_import_chain_does_not_load_scipy_signal():
     code = "import sys, offboard.control, offboard.daemon; print(sorted(m for m in sys.modules if m.startswith('scipy.signal')))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_jittered_dt_keeps_one_design_and_its_state():
+    """The daemon's ticks are jittered (control.trigger frame: 0.5-1.5 periods): the filter runs at
+    the nominal rate without restarting, i.e. exactly sosfilt of the 50 Hz design (it restarted at
+    every new dt before, which made it a first-order smoother)."""
+    rng = np.random.default_rng(3)
+    filt = ButterworthFilter(2, 5.0, (3,))
+    x = np.sin(2 * np.pi * 2.0 * 0.02 * np.arange(3000))[:, None] * [1.0, -2.0, 0.5] + rng.normal(0, 0.3, (3000, 3))
+    dts = 0.02 * rng.uniform(0.5, 1.5, len(x))
+    dts[0] = 0.02  # the daemon's first tick after a reset is one period
+    y = np.array([filt.step(dt, xi).copy() for dt, xi in zip(dts, x)])
+    assert list(filt._designs) == [0.02]
+    ref = signal.sosfilt(butter_lowpass_sos(2, 5.0, 50.0), x, axis=0)
+    assert np.max(np.abs(y - ref)) < 1e-12
+
+
+def test_lasting_rate_change_redesigns_without_jump():
+    filt = ButterworthFilter(2, 5.0, (2,))
+    x = np.array([1.5, -0.5])
+    for _ in range(500):
+        filt.step(0.02, x)
+    out = [filt.step(0.01, x).copy() for _ in range(1000)]  # the loop now runs at 100 Hz
+    design_dt, new = filt.design_interval(0.01)
+    assert abs(design_dt - 0.01) <= 0.2 * 0.01 and not new
+    assert 2 <= len(filt._designs) <= 6
+    assert np.max(np.abs(np.array(out) - x)) < 1e-9  # a constant input stays constant through every re-design

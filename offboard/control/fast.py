@@ -182,7 +182,7 @@ class FastNDOBackstepping(_Fast):
         self._fl[:] = 0
         self._fl[FK.F_OBS] = v is not None
         self._fy = np.zeros(self.shape).reshape(-1)
-        self._filter_dt = None
+        self.filter.reset(0.0)  # its sample interval
         self._out = np.zeros((9,) + self.shape)
         self._out[FK.BO_EHAT], self._out[FK.BO_VHAT] = self._ag[FK.BA_E], self._ag[FK.BA_VHAT]
         self._iout = np.zeros((3, self.edges.na), np.int64)
@@ -195,9 +195,8 @@ class FastNDOBackstepping(_Fast):
         dt, g, valid, has_valid = self._bearing_inputs(dt, g, valid)
         v, v0, v0_dot = self._rows_of(v, "v"), self._rows_of(v0, "v0"), self._rows_of(v0_dot, "v0_dot")
         exact = self._no_exact if alphadot_exact is None else self._rows_of(alphadot_exact, "alphadot_exact")
-        restart = self._filter_dt is None or dt != self._filter_dt  # ButterworthFilter.step's restart
-        self._filter_dt = dt
-        filt = np.array([self.filter.order, self.filter.effective_cutoff_hz(dt)])
+        design_dt, restart = self.filter.design_interval(dt)  # ButterworthFilter.step's design and restart
+        filt = np.array([self.filter.order, self.filter.effective_cutoff_hz(design_dt), design_dt])
         out = np.empty((9,) + self.shape)
         iout = np.empty((3, self.edges.na), np.int64)
         FK.backstepping_step(dt, g, valid, has_valid, v, v0, v0_dot, exact, alphadot_exact is not None,

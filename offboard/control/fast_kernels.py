@@ -351,8 +351,8 @@ def sos_steady_state(sos, zi):
 def backstepping_step(dt, g_in, valid_in, has_valid, v, v0, v0_dot, ad_exact, has_exact, obs, gs,
                       gn, og, filt, sos, zi, restart_filter, zi_restart, fy, ag, lv, fl, out, iout):
     """One period of NDOBacksteppingController.step; iout (3, na) = n_valid, saturated,
-    alpha_saturated. Butterworth (ButterworthFilter.step): if ``restart_filter`` (a new dt), ``sos``
-    (nsec, 6) is designed for ``filt`` = (order, effective cut-off Hz) at 1 / dt and ``zi`` (nsec, 2,
+    alpha_saturated. Butterworth (ButterworthFilter.step): if ``restart_filter`` (a new design), ``sos``
+    (nsec, 6) is designed for ``filt`` = (order, effective cut-off Hz, design interval s) and ``zi`` (nsec, 2,
     na * d) restarts at the steady state (``zi_restart`` (nsec, 2)) of the last output ``fy`` (na * d)."""
     M, d = g_in.shape
     na = v.shape[0]
@@ -404,7 +404,7 @@ def backstepping_step(dt, g_in, valid_in, has_valid, v, v0, v0_dot, ad_exact, ha
         out[BO_VC, q, :] = v0[q] + alpha[q]
     nsec = sos.shape[0]
     if restart_filter:
-        butter_lowpass_sos(int(filt[0]), filt[1], 1.0 / dt, sos)
+        butter_lowpass_sos(int(filt[0]), filt[1], 1.0 / filt[2], sos)
         sos_steady_state(sos, zi_restart)
         for k in range(nsec):
             for e in range(na * d):

@@ -8,7 +8,9 @@ from __future__ import annotations
 import numpy as np
 
 NYQUIST_FRACTION = 0.45  # the cut-off is clamped below this fraction of the sample rate
-MAX_DESIGNS = 64  # Butterworth designs kept per filter (one per distinct dt)
+MAX_DESIGNS = 64  # Butterworth designs kept per filter (one per distinct design interval)
+INTERVAL_SMOOTHING = 0.02  # weight of one sample's dt in the filter's running mean sample interval
+REDESIGN_TOLERANCE = 0.2  # the filter is re-designed when that mean drifts this far from its design
 
 
 def butter_lowpass_sos(order: int, cutoff_hz: float, fs: float) -> np.ndarray:
@@ -76,9 +78,14 @@ def saturate_norm(x: np.ndarray, limit: float | None) -> tuple[np.ndarray, np.nd
 
 class ButterworthFilter:
     """Butterworth low-pass of order ``order`` and cut-off ``cutoff_hz``, designed with
-    ``scipy.signal.butter(..., output="sos")`` (closed form, butter_lowpass_sos) for the sample interval ``dt`` passed to ``step``
-    (designs cached by dt; on a change of dt the filter restarts at the steady state of its last
-    output, so it does not jump).
+    ``scipy.signal.butter(..., output="sos")`` (closed form, butter_lowpass_sos) for the filter's
+    sample interval.
+
+    The sample interval is the running mean of the ``dt`` passed to ``step`` (``design_interval``):
+    a fixed dt is used exactly; a jittered one (the daemon's ticks) keeps one design and the
+    filter's state, as an autopilot's filters run at their loop's nominal rate. Only when the mean
+    drifts more than ``REDESIGN_TOLERANCE`` from the design (a lasting change of rate) is the filter
+    re-designed, restarting at the steady state of its last output, so it does not jump.
 
     One sample per call for every element of ``shape``: the second-order sections run in
     transposed direct form II with the state layout of ``scipy.signal.sosfilt``'s ``zi``
@@ -88,7 +95,8 @@ class ButterworthFilter:
     def __init__(self, order: int, cutoff_hz: float, shape: tuple):
         self.order, self.cutoff_hz, self.shape = int(order), float(cutoff_hz), tuple(shape)
         self._designs: dict[float, np.ndarray] = {}
-        self._dt: float | None = None
+        self._dt: float | None = None  # the design's sample interval
+        self._mean_dt: float | None = None
         self._zi: np.ndarray | None = None
         self._y = np.zeros(self.shape)
 
@@ -108,15 +116,31 @@ class ButterworthFilter:
         return min(self.cutoff_hz, NYQUIST_FRACTION / dt)
 
     def reset(self, value: np.ndarray | float = 0.0) -> None:
-        """Forget the state; the next sample starts the filter at steady state ``value``."""
+        """Forget the state and the sample interval; the next sample starts the filter at steady
+        state ``value``, designed for that sample's dt."""
         self._zi = None
+        self._dt = self._mean_dt = None
         self._y = np.broadcast_to(np.asarray(value, float), self.shape).copy()
 
+    def design_interval(self, dt: float) -> tuple[float, bool]:
+        """Take one sample interval ``dt``: returns (the sample interval the filter is designed
+        for, whether that design is new, i.e. the filter restarts at the steady state of its last
+        output). The compiled controllers call this too, so both decide alike."""
+        dt = float(dt)
+        if self._dt is None:
+            self._dt = self._mean_dt = dt
+            return dt, True
+        self._mean_dt += INTERVAL_SMOOTHING * (dt - self._mean_dt)
+        if abs(self._mean_dt - self._dt) > REDESIGN_TOLERANCE * self._dt:
+            self._dt = self._mean_dt
+            return self._dt, True
+        return self._dt, False
+
     def step(self, dt: float, x: np.ndarray) -> np.ndarray:
-        sos = self.design(dt)
-        if self._zi is None or dt != self._dt:
+        design_dt, new = self.design_interval(dt)
+        sos = self.design(design_dt)
+        if self._zi is None or new:
             self._zi = sos_steady_state(sos)[:, :, None] * self._y.reshape(1, 1, -1)
-            self._dt = dt
         y = np.asarray(x, float).reshape(-1)
         zi = self._zi
         for k in range(sos.shape[0]):
