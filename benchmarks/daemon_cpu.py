@@ -9,6 +9,7 @@ datagram, SO_TIMESTAMPNS) to the setpoint that acted on it leaving ``sendto`` (a
 variable is unset). ``--set KEY=VALUE`` adds a drone-config override (e.g. control.trigger=frame).
 
     python benchmarks/daemon_cpu.py [--formation cube] [--duration 40] [--set control.trigger=frame] [--profile 3]
+    python benchmarks/daemon_cpu.py --only 3     # one daemon on the machine, as on a companion computer
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def _set(extra: dict, key: str, value: str) -> None:
 
 
 async def fly(formation: str, duration: float, overrides: list[str], profile: int | None = None,
-              prof_path: Path | None = None) -> tuple[list[dict], list[dict]]:
+              prof_path: Path | None = None, only: set[int] | None = None) -> tuple[list[dict], list[dict]]:
     from offboard.demo.processes import Swarm, proc_cpu_seconds
     from offboard.core.ports import PortPlan
     from sim_bridge.server import SimBridge
@@ -64,6 +65,8 @@ async def fly(formation: str, duration: float, overrides: list[str], profile: in
     try:
         start_at = time.time() + 16.0 + 1.4 * f_ned.n  # the demo's lead
         for a in f_ned.ids:
+            if only and a not in only:
+                continue
             perf_paths[a] = out / f"perf{a}.json"
             env = {**os.environ, "OFFBOARD_PERF_OUT": str(perf_paths[a])}
             argv = [sys.executable, "-m", "offboard.cli", "run", str(by_id[a]), "--start-at", f"{start_at:.3f}",
@@ -98,11 +101,15 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=40.0, help="mission seconds flown (FLYING)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="drone-config override")
     ap.add_argument("--profile", type=int, metavar="ID", help="run daemon ID under cProfile and print its top functions")
+    ap.add_argument("--only", metavar="ID[,ID]", help="start only these daemons (one per companion computer, as "
+                    "deployed: the other vehicles stay on the ground, so the bearing error means nothing)")
     a = ap.parse_args()
+    only = {int(x) for x in a.only.split(",")} if a.only else None
     prof_path = Path(tempfile.mkdtemp(prefix="daemon_prof_")) / f"daemon{a.profile}.prof" if a.profile else None
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} (1 min) at start; "
-          f"formation {a.formation}, {a.duration:g} s flown, overrides {a.set or 'none'}")
-    rows, (end,) = asyncio.run(fly(a.formation, a.duration, a.set, a.profile, prof_path))
+          f"formation {a.formation}, {a.duration:g} s flown, overrides {a.set or 'none'}"
+          + (f", only daemons {sorted(only)}" if only else ""))
+    rows, (end,) = asyncio.run(fly(a.formation, a.duration, a.set, a.profile, prof_path, only))
     print("latency: from the bearing datagram's kernel arrival stamp to sendto of the setpoint that used it; "
           "'own p50/p99': from its dequeue in the daemon's bearing task (the process's own part, without the "
           "wait to be scheduled)")

@@ -69,6 +69,10 @@ class VehicleConfig:
     backend: Literal["pymavlink", "mavsdk"] = spec(
         "pymavlink", doc="pymavlink: our own MAVLink stack (every feature); mavsdk: MAVSDK 4 in-process, velocity "
                          "setpoints only, no signing, companion ids chosen by MAVSDK (docs/daemon.md, MAVSDK backend)")
+    receive: Literal["batched", "per_datagram"] = spec(
+        "batched", doc="in flight, batched: telemetry is read before each tick and each bearing frame (fewer "
+                       "wake-ups; every message keeps its kernel arrival stamp); per_datagram: the event loop wakes "
+                       "for each datagram (pymavlink backend; MAVSDK reads its own)")
 
     @property
     def source_system(self) -> int:

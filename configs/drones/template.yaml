@@ -11,6 +11,7 @@ vehicle:
   companion_sysid: null        # our source system id (null: the autopilot's, as a companion computer)
   companion_compid: 191        # MAV_COMP_ID_ONBOARD_COMPUTER
   backend: pymavlink           # pymavlink | mavsdk (MAVSDK 4: velocity setpoints only, no signing; docs/daemon.md)
+  receive: batched             # batched: in flight, telemetry read before each tick and bearing frame (fewer wake-ups) | per_datagram
 
 formation: ../formations/cube.yaml   # relative to this file; ENU or NED, 2D or 3D
 role: follower                 # optional: leader | follower; must agree with the formation's leaders

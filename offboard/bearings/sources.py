@@ -24,7 +24,6 @@ import ipaddress
 import math
 import os
 import socket
-import sys
 import time
 from collections import Counter, OrderedDict
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from ..config import BearingsConfig
 from ..core.bearing_wire import MAX_DATAGRAM, WireError, decode_frame
 from ..core.measurement import BearingMeasurement
 from ..signing import KeyFileError, read_private_file
+from ..udp import enable_arrival_stamps, recv_stamped
 from .book import ArrivedFrame
 
 _CLOSED = object()
@@ -50,9 +50,6 @@ LANE_RCVBUF = 1 << 20
 MAX_SENDERS = 1024  # replay state kept for at most this many authenticated senders
 MAX_LANES = 8  # proven senders with a socket of their own (least recently proven closed first)
 KERNEL_DROPS_EVERY_S = 1.0  # /proc/net/udp read at most this often (the kernel's per-socket drop count)
-# the kernel's arrival time of each datagram (Linux SO_TIMESTAMPNS = SCM_TIMESTAMPNS = 35): stamps
-# are judged when the datagram arrived, not when a busy daemon got round to reading it
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 
 # Rejections made here, before the decoder (counted in ``rejected_frames`` with the decoder's).
 SOURCE_REASONS = ("not_allowed", "rate_limited", "unauthenticated", "bad_signature", "replayed")
@@ -324,11 +321,7 @@ class UdpBearingSource:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF if peer is None else LANE_RCVBUF)
             if hasattr(socket, "SO_REUSEPORT"):  # lanes: connected sockets on the same port
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-            if SO_TIMESTAMPNS is not None:
-                try:
-                    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-                except OSError:
-                    pass
+            enable_arrival_stamps(sock)
             sock.bind((self.bind_host, port))
             if peer is not None:
                 sock.connect(peer)
@@ -413,17 +406,12 @@ class UdpBearingSource:
             self.refresh_kernel_drops()
         for _ in range(DRAIN_BATCH):
             try:
-                data, anc, _, addr = sock.recvmsg(MAX_DATAGRAM + 1, 64)
+                data, addr, arrival = recv_stamped(sock, MAX_DATAGRAM + 1)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:  # e.g. ICMP port unreachable reported on the socket
                 self.stats["socket_errors"] += 1
                 return
-            arrival = None
-            for level, kind, value in anc:
-                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
-                    arrival = int.from_bytes(value[:8], "little", signed=True) + \
-                        int.from_bytes(value[8:16], "little", signed=True) * 1e-9
             self.datagram(data, addr, arrival if arrival is not None and self.clock is time.time else self.clock())
 
     def refresh_kernel_drops(self) -> int:

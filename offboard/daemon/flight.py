@@ -112,15 +112,24 @@ def _stalled(watch: asyncio.Task) -> bool:
 
 async def _loop(d, watch: asyncio.Task) -> str:
     """Drift-free: tick k at t0 + k * period on loop.time(); a tick more than a period late is
-    skipped (counted in overruns), never bursted."""
+    skipped (counted in overruns), never bursted. Telemetry is read in batches meanwhile
+    (``vehicle.receive``), before each tick and each bearing frame."""
     loop = asyncio.get_running_loop()
-    ls = d.loop_state
     t0 = loop.time()
-    k = 0
-    ls.last_tick = None
+    d.loop_state.last_tick = None
     d.ctrl.reset(None)
     _enter_flying_state(d)
     d.sup.begin_flight(time.monotonic())
+    batched = d.vehicle.batch_receive(d.cfg.vehicle.receive == "batched")
+    try:
+        return await _ticks(d, watch, loop, t0)
+    finally:
+        if batched:
+            d.vehicle.batch_receive(False)
+
+
+async def _ticks(d, watch: asyncio.Task, loop, t0: float) -> str:
+    ls, k = d.loop_state, 0
     while True:
         k += 1
         target = t0 + k * d.period
@@ -135,6 +144,7 @@ async def _loop(d, watch: asyncio.Task) -> str:
             await _frame_or_deadline(d, loop, target - d.period, target)
         elif delay > 0:
             await asyncio.sleep(delay)
+        d.vehicle.drain()  # the telemetry that arrived since the last wake-up (batched receive)
         if d.stop.is_set():
             return "stop"
         now = time.time()
@@ -165,19 +175,43 @@ async def _loop(d, watch: asyncio.Task) -> str:
         ls.max_tick_s = max(ls.max_tick_s, time.perf_counter() - t_tick)
 
 
+class SlotWait:
+    """The flight loop waiting for its tick in the slot [earliest, deadline) with one timer: at
+    ``earliest`` if a frame is already in, else at ``deadline``; a frame arriving meanwhile
+    (``frame``) ends the wait at once, or at ``earliest`` if it came before the slot started."""
+
+    def __init__(self, loop, earliest: float, deadline: float, fresh: bool):
+        self.loop, self.earliest = loop, earliest
+        self.done = loop.create_future()
+        self._timer = loop.call_at(earliest if fresh else deadline, self._wake)
+
+    def _wake(self) -> None:
+        if not self.done.done():
+            self.done.set_result(None)
+
+    def frame(self) -> None:
+        if self.done.done():
+            return
+        if self.loop.time() >= self.earliest:
+            self._wake()
+        else:
+            self._timer.cancel()
+            self._timer = self.loop.call_at(self.earliest, self._wake)
+
+    def cancel(self) -> None:
+        self._timer.cancel()
+
+
 async def _frame_or_deadline(d, loop, earliest: float, deadline: float) -> None:
     """control.trigger frame: return at once when a fresh bearing frame came in this slot
-    [earliest, deadline) (never before ``earliest``: one tick per slot at most), else at ``deadline``."""
-    if (wait := earliest - loop.time()) > 0:
-        await asyncio.sleep(wait)
-    if not d.fresh_frame and (wait := deadline - loop.time()) > 0:
-        fut = loop.create_future()
-        d.frame_waiter = fut
-        timer = loop.call_at(deadline, lambda: fut.done() or fut.set_result(False))
+    [earliest, deadline) (never before ``earliest``: one tick per slot at most), else at ``deadline``.
+    One wake-up per slot: the frame's own, or one timer."""
+    if not (d.fresh_frame and loop.time() >= earliest):
+        wait = d.frame_waiter = SlotWait(loop, earliest, deadline, d.fresh_frame)
         try:
-            await fut
+            await wait.done
         finally:
-            timer.cancel()
+            wait.cancel()
             d.frame_waiter = None
     d.fresh_frame = False
 

@@ -108,7 +108,7 @@ class Daemon:
         self.loop_state = LoopState()
         self.reported: set = set()  # kinds of problems already logged once
         self.fresh_frame = False  # control.trigger frame: a frame came in since the last tick
-        self.frame_waiter: asyncio.Future | None = None  # the flight loop waiting for one
+        self.frame_waiter = None  # flight.SlotWait: the flight loop waiting for one
         self.perf = Perf(os.environ[PERF_ENV]) if os.environ.get(PERF_ENV) else None
 
     # ------------------------------------------------------------------ helpers
@@ -152,11 +152,12 @@ class Daemon:
             t_in = time.time()
             if self.perf is not None:  # from the datagram's arrival (kernel stamp) where the source has it
                 self.perf.frame_in(getattr(frame, "arrival", None) or t_in, t_in)
+            self.vehicle.drain()  # the attitude up to this frame (batched receive)
             rep = self.book.ingest(frame, t_in, self.vehicle.attitude)
             if rep.accepted:
                 self.fresh_frame = True
-                if self.frame_waiter is not None and not self.frame_waiter.done():
-                    self.frame_waiter.set_result(True)
+                if self.frame_waiter is not None:
+                    self.frame_waiter.frame()
             if rep.first_problem:
                 key = next(iter(rep.dropped))
                 if key not in self.reported:  # each kind of drop logged once (counted in the book)

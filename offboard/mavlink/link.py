@@ -19,11 +19,13 @@ from collections.abc import AsyncIterator, Iterable
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .. import signing as _signing
+from ..udp import enable_arrival_stamps, recv_stamped
 from .url import Endpoint, parse_url
 
 log = logging.getLogger(__name__)
 
 QUEUE_SIZE = 512
+DRAIN_BATCH = 256  # datagrams read per ``drain`` at most (a flood must not hold the flight loop)
 # A followed autopilot's address moves only after it has been silent this long (PX4 or the simulator
 # restarted on another port); while it speaks, a frame with its sysid from elsewhere is refused.
 RETARGET_SILENCE_S = 2.0
@@ -153,6 +155,8 @@ class MavlinkLink:
         self._autopilot_addr: dict[int, tuple] = {}  # sysid -> (address, compid) of its last autopilot HEARTBEAT
         self._refused_logged: set = set()
         self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None  # the UDP socket under _transport (``drain`` reads it)
+        self._batched = False
         self._serial: _SerialPort | None = None
         self._subs: list[tuple[asyncio.Queue, frozenset[str] | None]] = []
         self._listeners: list = []
@@ -185,18 +189,22 @@ class MavlinkLink:
         loop = asyncio.get_running_loop()
         if ep.scheme == "serial":
             link._serial = _SerialPort(link, ep.device, ep.baud)
-        elif ep.scheme == "udpin":
-            link._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Datagrams(link), local_addr=(ep.host, ep.port))
         else:
-            link._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Datagrams(link), local_addr=("0.0.0.0", ep.local_port))
-        if link._transport is not None:  # a telemetry burst must not overflow the default ~200 kB
-            sock = link._transport.get_extra_info("socket")
+            host = ep.host if ep.scheme == "udpin" else "0.0.0.0"
+            sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
             try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-            except (OSError, AttributeError):
-                pass
+                try:  # a telemetry burst must not overflow the default ~200 kB
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+                except OSError:
+                    pass
+                enable_arrival_stamps(sock)
+                sock.bind((host, ep.port if ep.scheme == "udpin" else ep.local_port))
+                sock.setblocking(False)
+                link._transport, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(link), sock=sock)
+            except BaseException:
+                sock.close()
+                raise
+            link._sock = sock
         return link
 
     async def close(self) -> None:
@@ -222,6 +230,43 @@ class MavlinkLink:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    # ----- receiving in batches -----
+    def batch_receive(self, on: bool) -> bool:
+        """``on``: the event loop no longer wakes for each datagram; ``drain`` reads what has
+        arrived (each message stamped with its kernel arrival time). Off: everything waiting is
+        read first, then the loop wakes per datagram again. Returns whether batching is on (a
+        serial link never batches)."""
+        if self._transport is None or self._sock is None or self._closed:
+            self._batched = False
+            return False
+        if on and not self._batched:
+            self._transport.pause_reading()
+            self._batched = True
+        elif not on and self._batched:
+            self.drain()
+            self._batched = False
+            if not self._transport.is_closing():
+                self._transport.resume_reading()
+        return self._batched
+
+    def drain(self, limit: int = DRAIN_BATCH) -> int:
+        """Read up to ``limit`` waiting datagrams while batching (else nothing); returns how many."""
+        if not self._batched:
+            return 0
+        sock, n = self._sock, 0
+        while n < limit:
+            try:
+                data, addr, arrival = recv_stamped(sock)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:  # e.g. ICMP port unreachable after a send to a dead peer
+                self._stats["rx_errors"] += 1
+                log.debug("MAVLink link %s: receive error %s", self.endpoint, e)
+                break
+            n += 1
+            self._on_datagram(data, addr, arrival)
+        return n
 
     @property
     def local_address(self) -> tuple | None:
@@ -320,23 +365,24 @@ class MavlinkLink:
         finally:
             self.unsubscribe(q)
 
-    def _on_datagram(self, data: bytes, addr) -> None:
+    def _on_datagram(self, data: bytes, addr, arrival: float | None = None) -> None:
+        """One datagram from ``addr``; ``arrival``: its kernel receive stamp (UNIX s), else now."""
         self._stats["datagrams"] += 1
-        data = self._peek(data, addr)
+        data = self._peek(data, addr, arrival)
         if not data:
             return
-        self._dispatch(self._parse(data), addr)
+        self._dispatch(self._parse(data), addr, arrival)
         # A datagram carries whole frames: a truncated tail must not poison the next one.
         if self.mav.buf_len():
             self._stats["parse_errors"] += 1
             self._reset_parser()
 
-    def _peek(self, data: bytes, addr) -> bytes:
+    def _peek(self, data: bytes, addr, now: float | None = None) -> bytes:
         """Walk the frames of one datagram by their headers alone: count them by message id and,
         with ``decode_only``, drop the unused ones before pymavlink parses (or verifies) anything.
         Bytes that do not look like a frame are handed on whole (the parser counts them)."""
         i, n, keep, kept, skipped = 0, len(data), self._decode, [], False
-        rx_by_id, now = self.rx_by_id, None
+        rx_by_id = self.rx_by_id
         while i + 8 <= n:
             magic = data[i]
             if magic == 0xFD and i + 12 <= n:
@@ -390,9 +436,9 @@ class MavlinkLink:
                 return self.peers[target]
         return self.remote
 
-    def _dispatch(self, msgs: list, addr=None) -> int:
+    def _dispatch(self, msgs: list, addr=None, now: float | None = None) -> int:
         good = 0
-        now = time.time()
+        now = time.time() if now is None else now
         for m in msgs:
             name = m.get_type()
             if name == "BAD_DATA":

@@ -389,6 +389,12 @@ class MavsdkVehicle:
     def send_setpoint(self, sp) -> None:
         raise SetpointError("MAVSDK backend: no raw setpoint stream (use sender())")
 
+    def batch_receive(self, on: bool) -> bool:
+        return False  # mavsdk_server owns the telemetry link
+
+    def drain(self) -> None:
+        pass
+
     async def close(self) -> None:
         if self.backend is not None:
             await self.backend.close()

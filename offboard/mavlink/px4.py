@@ -334,6 +334,15 @@ class MavlinkVehicle:
 
         send_setpoint(self, sp)
 
+    def batch_receive(self, on: bool) -> bool:
+        """The link wakes the event loop no more for each telemetry datagram; ``drain`` reads
+        them (stamped with their kernel arrival). The flight loop drains before each tick and each
+        bearing frame: about 40 wake-ups a second fewer."""
+        return self.link.batch_receive(on)
+
+    def drain(self) -> None:
+        self.link.drain()
+
     def time_boot_ms(self) -> int:
         return int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
 

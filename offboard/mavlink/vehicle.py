@@ -51,6 +51,10 @@ class Vehicle(Protocol):
 
     def send_setpoint(self, sp: Setpoint) -> None: ...  # once, now (stop action's hold stream)
 
+    def batch_receive(self, on: bool) -> bool: ...  # telemetry read only by ``drain`` (fewer wake-ups); False: not batching
+
+    def drain(self) -> None: ...  # read the telemetry that has arrived (while batching; else nothing)
+
     async def aclose(self) -> None: ...
 
 
