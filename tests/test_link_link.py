@@ -196,3 +196,35 @@ async def test_own_heartbeat_task(port_plan):
     finally:
         await client.close()
         await vehicle.close()
+
+
+async def test_batched_receive_reads_only_on_drain_with_kernel_arrival_stamps(port_plan):
+    import time
+
+    client, vehicle = await pair(port_plan)
+    try:
+        q = client.subscribe(["HEARTBEAT", "ATTITUDE"])
+        assert client.batch_receive(True)
+        t_sent = time.time()
+        for k in range(5):
+            vehicle.send(vehicle.mav.attitude_encode(k, 0.1 * k, 0.0, 0.0, 0, 0, 0))
+        await asyncio.sleep(0.2)  # the event loop runs, but nothing is read while batching
+        assert q.empty() and client.stats["datagrams"] == 0
+        t_drain = time.time()
+        assert client.drain() == 5
+        got = [q.get_nowait() for _ in range(5)]
+        assert [m.time_boot_ms for m in got] == list(range(5))
+        stamps = [rx_time(m) for m in got]
+        assert all(t_sent - 0.01 <= t <= t_drain for t in stamps)  # when they arrived, not when read
+        assert t_drain - max(stamps) > 0.1
+        vehicle.send(heartbeat(vehicle))
+        await asyncio.sleep(0.1)
+        assert q.empty()
+        assert client.batch_receive(False) is False  # reads what is waiting, then per datagram again
+        assert q.get_nowait().get_type() == "HEARTBEAT"
+        vehicle.send(heartbeat(vehicle))
+        assert (await next_of(q)).get_type() == "HEARTBEAT"
+        assert client.drain() == 0  # not batching: nothing to drain
+    finally:
+        await client.close()
+        await vehicle.close()
