@@ -3,10 +3,12 @@ daemon must do at its rates, and nothing of the daemon's own work.
 
 This process plays N autopilots and a camera: per receiver, the telemetry the daemon's link gets
 from the simulator in ``benchmarks/daemon_cpu.py`` (messages/s by id, pymavlink-encoded) and a
-30 Hz bearing frame of 4 bearings (the real wire encoder). Each receiver is a subprocess with one
-event loop at one of three levels:
+30 Hz bearing frame of 4 bearings (the real wire encoder). Each receiver is a subprocess at one of
+these levels:
 
-- ``tick``: a drift-free 50 Hz loop that sends one packed SET_POSITION_TARGET_LOCAL_NED (the
+- ``plain``: no event loop: ``time.sleep`` to each 50 Hz slot and one ``sendto`` of a packed
+  SET_POSITION_TARGET_LOCAL_NED (the daemon's encoder);
+- ``tick``: the same in an asyncio loop: a drift-free 50 Hz loop that sends one packed SET_POSITION_TARGET_LOCAL_NED (the
   daemon's encoder) and receives nothing;
 - ``io``: the same, plus the telemetry and bearing datagrams read and dropped unparsed;
 - ``decode``: the same, plus every telemetry datagram through pymavlink's ``parse_buffer`` and
@@ -27,7 +29,6 @@ import asyncio
 import json
 import os
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -40,7 +41,7 @@ TELEMETRY_HZ = {"LOCAL_POSITION_NED": 30.0, "ATTITUDE_QUATERNION": 30.0, "ATTITU
                 "EXTENDED_SYS_STATE": 2.0, "HEARTBEAT": 1.0}
 CAMERA_HZ = 30.0
 RATE_HZ = 50.0
-LEVELS = ("tick", "io", "decode", "batched")
+LEVELS = ("plain", "tick", "io", "decode", "batched")
 
 
 def _free_udp_ports(k: int) -> list[int]:
@@ -54,6 +55,33 @@ def _free_udp_ports(k: int) -> list[int]:
 
 
 # ---- the receiver (a subprocess)
+
+def _plain(autopilot_port: int, duration: float) -> dict:
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from offboard.mavlink.setpoint_frame import PackedSetpoint
+
+    mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    print("ready", flush=True)
+    t0, k, c0 = time.monotonic(), 0, None
+    while True:
+        k += 1
+        delay = t0 + k / RATE_HZ - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        if c0 is None and k == int(2.0 * RATE_HZ):
+            c0, w0 = os.times(), time.monotonic()
+        sp = PackedSetpoint(k, 1, 1, 1, 3527, 0.0, 0.0, 0.0, 0.1 * k % 1.0, 0.2, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0)
+        out.sendto(sp.pack(mav), ("127.0.0.1", autopilot_port))
+        mav.seq = (mav.seq + 1) % 256
+        if c0 is not None and time.monotonic() - w0 >= duration:
+            break
+    c1, w1 = os.times(), time.monotonic()
+    return {"level": "plain", "cpu_pct": 100.0 * ((c1.user - c0.user) + (c1.system - c0.system)) / (w1 - w0),
+            "user_s": c1.user - c0.user, "sys_s": c1.system - c0.system,
+            "ticks_per_s": (k - int(2.0 * RATE_HZ)) / (w1 - w0), "telemetry": 0.0, "bearings": 0.0, "messages": 0.0}
+
 
 async def _receive(level: str, telemetry_port: int, camera_port: int, autopilot_port: int, duration: float) -> dict:
     from pymavlink.dialects.v20 import common as mavlink2
@@ -186,7 +214,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.receiver:
         level, tport, cport, aport, dur = a.receiver
-        print(json.dumps(asyncio.run(_receive(level, int(tport), int(cport), int(aport), float(dur)))))
+        r = _plain(int(aport), float(dur)) if level == "plain" else \
+            asyncio.run(_receive(level, int(tport), int(cport), int(aport), float(dur)))
+        print(json.dumps(r))
         return 0
     levels = [x for x in a.levels.split(",") if x]
     bad = [x for x in levels if x not in LEVELS]

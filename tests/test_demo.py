@@ -50,6 +50,20 @@ def test_demo_pentagon_converges_and_writes_report(tmp_path):
     assert sum(line.startswith("t=") for line in r.stdout.splitlines()) >= 20
 
 
+def test_chosen_port_offsets_stay_below_the_ephemeral_range():
+    """Every port of a chosen plan is below the kernel's automatic range: another program's
+    outgoing socket cannot take one between the probe and our bind."""
+    import random
+
+    from offboard.ports import ephemeral_ports
+
+    lo, _ = ephemeral_ports()
+    rng = random.Random(5)
+    for n in (1, 8, 32):
+        for _ in range(40):
+            assert max(PortPlan(find_free_offset(n, rng=rng)).all_ports(n)) < lo
+
+
 def test_forced_busy_port_offset_fails_with_a_clear_message(tmp_path):
     offset = find_free_offset(8)
     busy = PortPlan(offset).client_offboard(3)  # the port the 4th daemon would listen on
