@@ -56,42 +56,67 @@ def _free_udp_ports(k: int) -> list[int]:
 
 # ---- the receiver (a subprocess)
 
+class _Setpoints:
+    """The 50 Hz setpoint stream and the measured window (from 2 s in, after the senders started)."""
+
+    WARMUP = int(2.0 * RATE_HZ)
+
+    def __init__(self, duration: float, counts: dict):
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        from offboard.mavlink.setpoint_frame import PackedSetpoint
+
+        self.packed, self.duration, self.counts = PackedSetpoint, duration, counts
+        self.mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.k, self.c0 = 0, None
+
+    def next_delay(self, t0: float, now: float) -> float:
+        self.k += 1
+        return t0 + self.k / RATE_HZ - now
+
+    def frame(self) -> bytes:
+        """This slot's SET_POSITION_TARGET_LOCAL_NED; starts the window at its slot."""
+        if self.c0 is None and self.k == self.WARMUP:
+            self.c0, self.w0, self.before = os.times(), time.monotonic(), dict(self.counts)
+        k = self.k
+        data = self.packed(k, 1, 1, 1, 3527, 0.0, 0.0, 0.0, 0.1 * k % 1.0, 0.2, -0.1, 0.0, 0.0, 0.0, 0.0,
+                           0.0).pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return data
+
+    def over(self) -> bool:
+        return self.c0 is not None and time.monotonic() - self.w0 >= self.duration
+
+    def result(self, level: str) -> dict:
+        c1, w1 = os.times(), time.monotonic()
+        wall = w1 - self.w0
+        return {"level": level, "cpu_pct": 100.0 * ((c1.user - self.c0.user) + (c1.system - self.c0.system)) / wall,
+                "user_s": c1.user - self.c0.user, "sys_s": c1.system - self.c0.system,
+                "ticks_per_s": (self.k - self.WARMUP) / wall,
+                **{key: (n - self.before[key]) / wall for key, n in self.counts.items()}}
+
+
 def _plain(autopilot_port: int, duration: float) -> dict:
-    from pymavlink.dialects.v20 import common as mavlink2
-
-    from offboard.mavlink.setpoint_frame import PackedSetpoint
-
-    mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    sp = _Setpoints(duration, {"telemetry": 0, "bearings": 0, "messages": 0})
     out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     print("ready", flush=True)
-    t0, k, c0 = time.monotonic(), 0, None
-    while True:
-        k += 1
-        delay = t0 + k / RATE_HZ - time.monotonic()
-        if delay > 0:
+    t0 = time.monotonic()
+    while not sp.over():
+        if (delay := sp.next_delay(t0, time.monotonic())) > 0:
             time.sleep(delay)
-        if c0 is None and k == int(2.0 * RATE_HZ):
-            c0, w0 = os.times(), time.monotonic()
-        sp = PackedSetpoint(k, 1, 1, 1, 3527, 0.0, 0.0, 0.0, 0.1 * k % 1.0, 0.2, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0)
-        out.sendto(sp.pack(mav), ("127.0.0.1", autopilot_port))
-        mav.seq = (mav.seq + 1) % 256
-        if c0 is not None and time.monotonic() - w0 >= duration:
-            break
-    c1, w1 = os.times(), time.monotonic()
-    return {"level": "plain", "cpu_pct": 100.0 * ((c1.user - c0.user) + (c1.system - c0.system)) / (w1 - w0),
-            "user_s": c1.user - c0.user, "sys_s": c1.system - c0.system,
-            "ticks_per_s": (k - int(2.0 * RATE_HZ)) / (w1 - w0), "telemetry": 0.0, "bearings": 0.0, "messages": 0.0}
+        out.sendto(sp.frame(), ("127.0.0.1", autopilot_port))
+    return sp.result("plain")
 
 
 async def _receive(level: str, telemetry_port: int, camera_port: int, autopilot_port: int, duration: float) -> dict:
     from pymavlink.dialects.v20 import common as mavlink2
 
     from offboard.core import bearing_wire
-    from offboard.mavlink.setpoint_frame import PackedSetpoint
 
     loop = asyncio.get_running_loop()
-    mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    mav = mavlink2.MAVLink(None, srcSystem=3, srcComponent=1)  # the telemetry's parser
     counts = {"telemetry": 0, "bearings": 0, "messages": 0}
+    sp = _Setpoints(duration, counts)
 
     class Telemetry(asyncio.DatagramProtocol):
         def datagram_received(self, data, addr):
@@ -128,27 +153,13 @@ async def _receive(level: str, telemetry_port: int, camera_port: int, autopilot_
         await loop.create_datagram_endpoint(Camera, local_addr=("127.0.0.1", camera_port))
     print("ready", flush=True)
     t0 = loop.time()
-    k = 0
-    c0 = None
-    while True:
-        k += 1
-        delay = t0 + k / RATE_HZ - loop.time()
-        if delay > 0:
+    while not sp.over():
+        if (delay := sp.next_delay(t0, loop.time())) > 0:
             await asyncio.sleep(delay)
-        if c0 is None and k == int(2.0 * RATE_HZ):  # after the senders started
-            c0, w0, before = os.times(), time.monotonic(), dict(counts)
         if level == "batched":
             drain()
-        sp = PackedSetpoint(k, 1, 1, 1, 3527, 0.0, 0.0, 0.0, 0.1 * k % 1.0, 0.2, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0)
-        out.sendto(sp.pack(mav), ("127.0.0.1", autopilot_port))
-        mav.seq = (mav.seq + 1) % 256
-        if c0 is not None and time.monotonic() - w0 >= duration:
-            break
-    c1, w1 = os.times(), time.monotonic()
-    cpu = (c1.user - c0.user) + (c1.system - c0.system)
-    return {"level": level, "cpu_pct": 100.0 * cpu / (w1 - w0), "user_s": c1.user - c0.user,
-            "sys_s": c1.system - c0.system, "ticks_per_s": (k - int(2.0 * RATE_HZ)) / (w1 - w0),
-            **{key: (n - before[key]) / (w1 - w0) for key, n in counts.items()}}
+        out.sendto(sp.frame(), ("127.0.0.1", autopilot_port))
+    return sp.result(level)
 
 
 # ---- the senders (this process)

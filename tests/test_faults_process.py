@@ -102,6 +102,8 @@ async def test_sigkill_failsafe_then_restart_rejoins_without_a_jump(port_plan, t
     world = world_of(f)
     docs = documents(port_plan, tmp_path, world)
     cfg_path = tmp_path / "victim.yaml"
+    # SIGKILL loses the rows not yet flushed: flush often, the test reads the killed daemon's log
+    docs[VICTIM].setdefault("log", {})["flush_s"] = 0.2
     cfg_path.write_text(yaml.safe_dump(docs[VICTIM]))
     cfgs = [config_from_dict(d) for d in docs]
     stop = asyncio.Event()
