@@ -150,3 +150,44 @@ async def test_request_streams_against_the_simulator(port_plan):
             assert new[1] == 0 and new[30] == 0 and new[33] == 0 and new[31] >= 5, new
         finally:
             await link.close()
+
+
+async def test_attitude_is_not_decoded_while_quaternions_flow_and_is_again_when_they_stop(port_plan):
+    """PX4 sends ATTITUDE (~100 Hz) beside ATTITUDE_QUATERNION (~50 Hz): the daemon reads the
+    quaternion, so ATTITUDE is skipped unparsed while quaternions come and used again after
+    QUATERNION_FRESH_S without one."""
+    from offboard.mavlink.px4 import QUATERNION_FRESH_S
+
+    link = await MavlinkLink.open(f"udpin://127.0.0.1:{port_plan.client_offboard(0)}")
+    v = MavlinkVehicle(link, 1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    dest = ("127.0.0.1", port_plan.client_offboard(0))
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    ATT = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+
+    def send(*msgs):
+        for m in msgs:
+            sock.sendto(m.pack(mav), dest)
+            mav.seq = (mav.seq + 1) % 256
+
+    try:
+        v.decode_only_used()
+        send(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, 29, 393216, 3),
+             mav.attitude_encode(1, 0.3, 0.0, 0.0, 0, 0, 0))
+        await settle(link, 2)
+        assert link.skipped_by_id.get(ATT, 0) == 0 and v.state.attitude is not None  # no quaternion yet: used
+        roll_only = v.state.attitude.copy()
+        send(mav.attitude_quaternion_encode(2, 1.0, 0.0, 0.0, 0.0, 0, 0, 0, [0.0] * 4),
+             mav.attitude_encode(3, 0.5, 0.0, 0.0, 0, 0, 0))
+        await settle(link, 4)
+        assert link.skipped_by_id.get(ATT, 0) == 1  # skipped unparsed while quaternions come
+        assert not (v.state.attitude == roll_only).all()  # the quaternion's (identity) attitude
+        await asyncio.sleep(QUATERNION_FRESH_S + 0.1)
+        send(mav.attitude_encode(4, 0.5, 0.0, 0.0, 0, 0, 0))  # skipped, and it turns decoding back on
+        send(mav.attitude_encode(5, 0.5, 0.0, 0.0, 0, 0, 0))
+        await settle(link, 6)
+        assert link.skipped_by_id[ATT] == 2
+        assert v.state.attitude_time > v.state.quaternion_time + QUATERNION_FRESH_S  # ATTITUDE is the attitude again
+    finally:
+        sock.close()
+        await link.close()

@@ -20,7 +20,7 @@ from . import policy
 from .record import EXIT_LEFT_OFFBOARD
 
 
-PERF_ENV = "OFFBOARD_PERF_OUT"  # set to a path: the daemon writes its Perf figures there on exit
+PERF_ENV = "OFFBOARD_PERF_OUT"  # a path ("{vehicle}" -> the agent id): the daemon writes its Perf figures there on exit
 
 
 class Perf:

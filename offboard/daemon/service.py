@@ -109,7 +109,8 @@ class Daemon:
         self.reported: set = set()  # kinds of problems already logged once
         self.fresh_frame = False  # control.trigger frame: a frame came in since the last tick
         self.frame_waiter = None  # flight.SlotWait: the flight loop waiting for one
-        self.perf = Perf(os.environ[PERF_ENV]) if os.environ.get(PERF_ENV) else None
+        perf_path = os.environ.get(PERF_ENV, "").replace("{vehicle}", str(cfg.vehicle.id))
+        self.perf = Perf(perf_path) if perf_path else None
 
     # ------------------------------------------------------------------ helpers
 

@@ -129,7 +129,7 @@ class VehicleState:
     landed_state: int = 0  # MAV_LANDED_STATE
     home: tuple | None = None  # (lat deg, lon deg, alt m, x, y, z local NED)
     statustext: deque = field(default_factory=lambda: deque(maxlen=20))  # (time, severity, text)
-    _quaternion_time: float = field(default=float("nan"), repr=False)
+    quaternion_time: float = field(default=float("nan"), repr=False)
 
     @property
     def landed(self) -> str:
@@ -166,7 +166,7 @@ class VehicleState:
             self.position = np.array([msg.x, msg.y, msg.z])
             self.velocity = np.array([msg.vx, msg.vy, msg.vz])
             self.position_time = t
-        elif name == "ATTITUDE_QUATERNION" or (name == "ATTITUDE" and not t - self._quaternion_time < 0.5):
+        elif name == "ATTITUDE_QUATERNION" or (name == "ATTITUDE" and not t - self.quaternion_time < QUATERNION_FRESH_S):
             # ATTITUDE only when no ATTITUDE_QUATERNION is coming (PX4 sends both)
             q = attitude_of(name, msg)
             if q is None:  # non-finite or degenerate: never enters the attitude history
@@ -174,7 +174,7 @@ class VehicleState:
             else:
                 self.attitude, self.attitude_time = q, t
                 if name == "ATTITUDE_QUATERNION":
-                    self._quaternion_time = t
+                    self.quaternion_time = t
                 self.attitude_history.add(t, q)
         elif name == "GLOBAL_POSITION_INT":
             self.global_position = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.relative_alt * 1e-3)
@@ -207,6 +207,10 @@ USED_MESSAGES = (mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_PARA
                  mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_COMMAND_ACK,
                  mavlink2.MAVLINK_MSG_ID_HOME_POSITION, mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
                  mavlink2.MAVLINK_MSG_ID_STATUSTEXT)
+# ATTITUDE is used only when no ATTITUDE_QUATERNION came for this long (PX4 sends both: on its
+# onboard link ATTITUDE at ~100 Hz, the quaternion at ~50 Hz); meanwhile it is not even decoded.
+QUATERNION_FRESH_S = 0.5
+_USED_WITHOUT_ATTITUDE = tuple(m for m in USED_MESSAGES if m != mavlink2.MAVLINK_MSG_ID_ATTITUDE)
 # Streams the daemon turns off on its link (Hz; <= 0 off): the ones it never reads. The streams it
 # reads keep the autopilot's rates (re-requesting ATTITUDE_QUATERNION and LOCAL_POSITION_NED at 30 Hz
 # and ATTITUDE off went with worse cube convergence in 2 of 2 flight tests: not understood yet).
@@ -239,6 +243,7 @@ class MavlinkVehicle:
         self.other_autopilots: set[int] = set()  # autopilot sysids heard on this link that are not ours
         self._t0 = time.monotonic()
         self._owns_link = False
+        self._decoding = None  # decode_only_used: the ids the link decodes now (ATTITUDE dropped while quaternions flow)
         self.signing = None  # signing.LinkSigning when this vehicle's link signs
         self.url = str(link.endpoint)
         link.follow(target_system, target_component)  # the stream goes only where this autopilot speaks from
@@ -350,12 +355,19 @@ class MavlinkVehicle:
     def decode_only_used(self) -> None:
         """Let the link parse only USED_MESSAGES; skipped frames from the autopilot's address
         still count as "heard from" (``state.link_age``)."""
-        self.link.decode_only(USED_MESSAGES)
+        self._decode(USED_MESSAGES)
         self.link.add_skip_listener(self._on_skipped)
 
+    def _decode(self, ids: tuple) -> None:
+        self._decoding = ids
+        self.link.decode_only(ids)
+
     def _on_skipped(self, sysid: int, now: float) -> None:
-        if sysid == self.target_system and not self.state.rx_time >= now:
-            self.state.rx_time = now
+        if sysid == self.target_system:
+            if not self.state.rx_time >= now:
+                self.state.rx_time = now
+            if self._decoding is _USED_WITHOUT_ATTITUDE and not now - self.state.quaternion_time < QUATERNION_FRESH_S:
+                self._decode(USED_MESSAGES)  # the quaternions stopped: ATTITUDE is the attitude again
 
     async def request_streams(self, rates: dict[int, float] | None = None, timeout: float = 0.5,
                               retries: int = 1) -> dict[int, str]:
@@ -390,7 +402,9 @@ class MavlinkVehicle:
         if name == "HEARTBEAT" and comp != self.target_component:
             return  # modes only from the autopilot component (as MAVSDK does)
         self.state.update(msg)
-        if name == "HEARTBEAT":
+        if name == "ATTITUDE_QUATERNION" and self._decoding is USED_MESSAGES:
+            self._decode(_USED_WITHOUT_ATTITUDE)
+        elif name == "HEARTBEAT":
             self.last_heartbeat = msg
             for f in self._hb_waiters:
                 if not f.done():
