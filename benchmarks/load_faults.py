@@ -24,15 +24,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import importlib.util  # noqa: E402
-
-_spec = importlib.util.spec_from_file_location("link_faults", ROOT / "benchmarks" / "link_faults.py")
-link_faults = importlib.util.module_from_spec(_spec)
-sys.modules["link_faults"] = link_faults  # dataclasses look their module up
-_spec.loader.exec_module(link_faults)
-
-from offboard.core.ports import PortPlan
-from offboard.ports import find_free_offset
+from benchmarks import link_faults  # noqa: E402
+from offboard.core.ports import PortPlan  # noqa: E402
+from offboard.ports import find_free_offset  # noqa: E402
 
 FIELD_RATE_HZ = 50.0
 

@@ -8,15 +8,11 @@ no drop in their lane, no queue overflow, no bearing dropped by the book), every
 reads is counted exactly once under a reason and none of the flood is accepted, and the follower's motion and the formation's error stay within the
 bound of the calm window (FLOOD_MOTION_BOUND)."""
 
-import importlib.util
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("bearing_flood", ROOT / "benchmarks" / "bearing_flood.py")
-bearing_flood = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bearing_flood)
+from benchmarks import bearing_flood
+
 
 N = 50_000
 

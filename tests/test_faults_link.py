@@ -10,20 +10,14 @@ through ``offboard relay``.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
+
+from benchmarks import link_faults
 
 from offboard.core.ports import PortPlan
 from offboard.ports import find_free_offset
 
-ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("link_faults", ROOT / "benchmarks" / "link_faults.py")
-link_faults = importlib.util.module_from_spec(_spec)
-sys.modules["link_faults"] = link_faults  # dataclasses look their module up
-_spec.loader.exec_module(link_faults)
 CASES = {c.name: c for c in link_faults.CASES}
 ALL_FLYING = ["flying"] * 4
 

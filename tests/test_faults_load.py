@@ -6,17 +6,9 @@ figures on a quiet machine are in docs/faults.md)."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("load_faults", ROOT / "benchmarks" / "load_faults.py")
-load_faults = importlib.util.module_from_spec(_spec)
-sys.modules["load_faults"] = load_faults  # dataclasses look their module up
-_spec.loader.exec_module(load_faults)
+from benchmarks import load_faults
 
 
 @pytest.mark.timeout(200)

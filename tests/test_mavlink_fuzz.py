@@ -7,16 +7,12 @@ from __future__ import annotations
 
 import asyncio
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from benchmarks import mavlink_fuzz as fz
 
-from benchmarks import mavlink_fuzz as fz  # noqa: E402
 
 N = 40_000
 RATE = 4000.0

@@ -38,6 +38,7 @@ from ..core.motion import LeaderVelocity
 from ..core.plants import Plant, build_plant
 from ..formation import Formation, FormationError
 from ..formation_file import load_formation
+from .simulator import whole_steps
 
 Integrator = Literal["rk4", "solve_ivp"]
 Alphadot = Literal["differentiated", "exact"]  # exact: the analytic alpha-dot from true states
@@ -279,11 +280,9 @@ def load_scenario(path: str | Path) -> Scenario:
     sim = f.sim
     dt, duration = sim.dt, sim.duration
     tc = dt if sim.control_period is None else sim.control_period
-    k = round(tc / dt)
-    if k < 1 or abs(k * dt - tc) > 1e-9 * tc:
+    if whole_steps(tc, dt) is None:
         raise y.error("sim.control_period", f"must be a whole multiple of dt = {dt}, got {tc}")
-    k = round(duration / tc)
-    if abs(k * tc - duration) > 1e-9 * duration:
+    if whole_steps(duration, tc) is None:
         raise y.error("sim.duration", f"must be a whole multiple of the control period {tc}, got {duration}")
     windows = _windows(y, f.metrics.windows, duration)
 

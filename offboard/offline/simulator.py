@@ -46,9 +46,18 @@ class SimResult:
         return self.p.shape[1]
 
 
-def _steps(total: float, step: float, what: str) -> int:
+def whole_steps(total: float, step: float) -> int | None:
+    """How many ``step``s make ``total`` (>= 1), or None if it is not a whole multiple (to 1e-9).
+    The one rule for dt, control period and duration (simulator, scenario and sweep files)."""
     k = int(round(total / step))
     if k < 1 or abs(k * step - total) > 1e-9 * max(1.0, total):
+        return None
+    return k
+
+
+def _steps(total: float, step: float, what: str) -> int:
+    k = whole_steps(total, step)
+    if k is None:
         raise ValueError(f"{what}: {total} is not a whole multiple of {step}")
     return k
 

@@ -41,6 +41,7 @@ from ..configfile import ConfigError, LocatedYaml, build
 from ..configfile import spec as rule
 from ..core.plants import build_plant
 from ..formation import Formation
+from ..offline.simulator import whole_steps
 
 REPO = Path(__file__).resolve().parents[2]
 FORMATIONS_DIR = REPO / "configs" / "formations"
@@ -412,8 +413,7 @@ def _gain_examples(axes):
 def _check_steps(y: LocatedYaml, sim: SimSettings) -> None:
     for what, total, step, fld in (("control_period", sim.tc, sim.dt, "sim.control_period"),
                                    ("duration", sim.duration, sim.tc, "sim.duration")):
-        k = round(total / step)
-        if k < 1 or abs(k * step - total) > 1e-9 * max(1.0, total):
+        if whole_steps(total, step) is None:
             raise y.error(fld, f"must be a whole multiple of {step:g}, got {total:g}")
 
 
