@@ -30,7 +30,9 @@ async def test_lossy_slow_link_converges_without_failsafe(tmp_path):
     assert r["state_before_stop"] == ALL_FLYING and r["modes_before_stop"] == ["OFFBOARD"] * 4
     relay = r["relay"][2]["forward"]
     assert relay["lost"] > 0.2 * relay["received"] and relay["duplicated"] > 0  # the faults were there
-    assert r["steady_error"] < 1.5 and r["steady_error"] < r["error_at_start"]  # converged (bound: docs/faults.md)
+    # converged: inside the clean-link spread of this setup (0.6-1.1, docs/faults.md). Not "below its
+    # start": a spawn near the shape starts lower than that spread (CI: start 0.57, steady 0.86)
+    assert r["steady_error"] < 1.5, r["steady_error"]
 
 
 @pytest.mark.timeout(250)
