@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from offboard.core.setpoint import Setpoint, decode
+from offboard.core.setpoint import Setpoint
 from sim_bridge.params import ParamTable
 
 log = logging.getLogger("sim_bridge.commander")
@@ -69,15 +69,6 @@ def rtl_return_height(rel_ned: np.ndarray, return_alt: float) -> float:
             h = min(dist / math.tan(math.radians(RTL_CONE_ANG_DEG)), h)
         h = max(h, 2.0 * NAV_ACC_RAD_M)
     return height if h < height else min(h, return_alt)  # PX4's constrain(h, current, max)
-
-
-def decode_setpoint(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate: float,
-                    body_to_ned: np.ndarray | None) -> Setpoint | str:
-    """PX4's type_mask rules (``offboard.core.setpoint.decode``): the core Setpoint (LOCAL NED,
-    ``kind`` the primary loop: position, velocity or acceleration) or a one-line reason why it is
-    ignored."""
-    r = decode(frame, mask, xyz, vxyz, axyz, yaw, yaw_rate, body_to_ned)
-    return r if isinstance(r, str) else Setpoint(*r)
 
 
 class Commander:

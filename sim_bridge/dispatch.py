@@ -8,8 +8,9 @@ import logging
 import math
 
 from offboard.core.setpoint import MAV_FRAME_BODY_NED, MAV_FRAME_LOCAL_NED
+from offboard.core.setpoint import decode as decode_setpoint
 from sim_bridge import telemetry as tm
-from sim_bridge.commander import ACCEPTED, DENIED, FAILED, decode_setpoint
+from sim_bridge.commander import ACCEPTED, DENIED, FAILED
 from sim_bridge.links import Link, addressed
 
 log = logging.getLogger("sim_bridge.dispatch")

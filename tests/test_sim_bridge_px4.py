@@ -20,7 +20,7 @@ from sim_bridge.params import (
     wire_to_int,
 )
 from offboard.core.setpoint import Setpoint
-from sim_bridge.commander import decode_setpoint
+from offboard.core.setpoint import decode as decode_setpoint
 
 
 @given(st.integers(min_value=-(2**31), max_value=2**31 - 1))

@@ -136,11 +136,11 @@ class Setpoint:
 
 
 def decode(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate: float,
-           body_to_ned: np.ndarray | None) -> tuple | str:
-    """SET_POSITION_TARGET_LOCAL_NED's fields read with PX4's type_mask rules: ``(kind, position,
-    velocity, acceleration, yaw, yaw_rate)`` in LOCAL NED (``kind`` the primary loop: "position",
-    "velocity" or "acceleration"; the other vectors given are feed-forward, None where ignored),
-    or a one-line reason why PX4 ignores the message.
+           body_to_ned: np.ndarray | None) -> Setpoint | str:
+    """SET_POSITION_TARGET_LOCAL_NED's fields read with PX4's type_mask rules: the Setpoint in
+    LOCAL NED (``kind`` the primary loop: "position", "velocity" or "acceleration"; the other
+    vectors given are feed-forward, None where ignored), or a one-line reason why PX4 ignores the
+    message.
 
     Supported: per group (position, velocity, acceleration) all three axes given or all ignored;
     at least one group; no FORCE flag; LOCAL_NED (1), or BODY_NED (8) for velocity/acceleration
@@ -180,4 +180,4 @@ def decode(frame: int, mask: int, xyz, vxyz, axyz, yaw: float, yaw_rate: float,
     if y is not None:
         yr = None  # PX4: yaw wins when both are given
     kind = "position" if pos is not None else ("velocity" if vel is not None else "acceleration")
-    return kind, pos, vel, acc, y, yr
+    return Setpoint(kind, pos, vel, acc, y, yr)
