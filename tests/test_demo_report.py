@@ -187,6 +187,16 @@ def test_height_table_measures_altitude_against_the_leaders_true_shape():
         assert rows[a].lowest_altitude == pytest.approx(LOWEST_ALTITUDE_M - 1.7, abs=1e-9)
 
 
+def test_a_follower_below_the_geofence_floor_is_named_in_a_warning():
+    from offboard.demo.report import HeightRow, floor_warning
+
+    rows = [HeightRow(3, 0.1, 4.7), HeightRow(5, -3.0, 0.9), HeightRow(6, -3.3, 0.7), HeightRow(7, 0.2, 1.6)]
+    text = floor_warning(rows, 1.5)
+    assert text.startswith("offboard demo: WARNING: followers 5, 6 flew below the geofence floor (1.5 m above home)")
+    assert "lowest 0.7 m" in text
+    assert floor_warning(rows[:1] + rows[3:], 1.5) is None
+
+
 def test_demo_cube_is_the_papers_cube_braced_and_five_times_stiffer():
     from offboard.formation import partition
 

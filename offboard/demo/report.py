@@ -15,6 +15,7 @@ import numpy as np
 from ..formation import Formation, bearings
 from ..core import metrics
 from ..core.rotation import ned_to_enu
+from .setup import FLOOR_ALTITUDE_M
 
 MAX_SIM_LAG_S = 0.5  # warn beyond this: half the bearing age the demo lets daemons accept
 
@@ -112,6 +113,18 @@ def height_table(formation: Formation, trace: Trace, final_window: float) -> lis
 def height_text(rows: list[HeightRow], final_window: float) -> str:
     return (f"altitude error vs the leaders' shape, mean of last {final_window:g} s (- = low), lowest altitude: "
             + ", ".join(f"{r.id}: {r.height_error:+.2f} m ({r.lowest_altitude:.1f} m)" for r in rows))
+
+
+def floor_warning(rows: list[HeightRow], floor_m: float) -> str | None:
+    """One line naming the followers whose true altitude went below the geofence floor, or None.
+    The fence acts on the autopilot's position estimate, so the truth can go lower."""
+    low = [r for r in rows if r.lowest_altitude < floor_m]
+    if not low:
+        return None
+    return (f"offboard demo: WARNING: followers {', '.join(str(r.id) for r in low)} flew below the geofence floor "
+            f"({floor_m:g} m above home), lowest {min(r.lowest_altitude for r in low):.1f} m (true altitude): the "
+            f"fence acts on PX4's position estimate, and this formation's lower layer wanders with PX4's "
+            f"velocity-estimate error (docs/results/demo_altitude.md)")
 
 
 def _fmt(x: float, spec: str = ".3f") -> str:
@@ -258,6 +271,7 @@ def report(args, f_ned: Formation, res, out: Path, edge_bound: float) -> int:
         "followers": [r.__dict__ | {"convergence_time": r.convergence_time if math.isfinite(r.convergence_time) else None}
                       for r in rows],
         "heights": [h.__dict__ for h in heights],
+        "below_floor": [h.id for h in heights if h.lowest_altitude < FLOOR_ALTITUDE_M],
         "cpu": res.cpu, "daemons": res.daemons,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
@@ -279,6 +293,8 @@ def report(args, f_ned: Formation, res, out: Path, edge_bound: float) -> int:
               f"overloaded: telemetry slows down (daemons may see link losses), bearings arrive late. "
               f"Close other programs and run again",
               file=sys.stderr)
+    if (low := floor_warning(heights, FLOOR_ALTITUDE_M)) is not None:
+        print(low, file=sys.stderr)
     for d in res.daemons:
         if d["stderr_tail"]:
             print(f"--- {d['name']} {d['exit']}; last lines of {out / 'daemons' / (d['name'] + '.stderr')}:",
