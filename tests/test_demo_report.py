@@ -177,7 +177,7 @@ def test_height_table_measures_altitude_against_the_leaders_true_shape():
     low = [f.index(a) for a in (5, 6, 7, 8)]
     end[low] += (0.0, 0.0, 1.2)                     # the lower layer 1.2 m below the leaders' shape
     start = end.copy()
-    start[:, 2] = -5.0
+    start[:, 2] = -(LOWEST_ALTITUDE_M + 5.0)  # above every end: each one's lowest is where it ends
     rows = {r.id: r for r in height_table(f, _trace(f, start, end), 2.0)}
     assert sorted(rows) == list(f.followers)
     for a in (3, 4):

@@ -41,7 +41,7 @@ PROFILE_REFERENCE = {
 }
 DISTURBANCE_WIND_NED = (0.0, 2.0, 0.0)  # m/s steady wind for the disturbance scenario
 START_ALTITUDE_M = 5.0     # every daemon climbs here first (drone config start.altitude)
-LOWEST_ALTITUDE_M = 5.0    # a 3D formation flies with its lowest vehicle this high
+LOWEST_ALTITUDE_M = 7.0    # a 3D formation flies with its lowest vehicle this high
 FLOOR_ALTITUDE_M = 1.5     # geofence floor of every daemon (its envelope slows descent from 1 m above)
 FOLLOWER_OFFSET_M = (2.0, 4.0)  # followers start this far (horizontally) from their target
 SPAWN_SPACING_M = 2.0
