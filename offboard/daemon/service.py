@@ -203,11 +203,18 @@ class Daemon:
 
     def _hold_fn(self):
         """Setpoint stream during the handshake: hold the point where we are (if airborne and
-        known), otherwise zero velocity; always through the envelope."""
+        known), otherwise zero velocity; always through the envelope. A daemon that finds its
+        vehicle already in the air (restarted) holds where it first sees it: zero velocity would
+        let it drift with the autopilot's velocity-estimate error."""
 
         def fn():
             p, v = self.position()
-            if self.hold_point is not None and self.vehicle.state.altitude > 0.5:
+            airborne = self.vehicle.state.altitude > 0.5
+            if self.hold_point is None and airborne and np.all(np.isfinite(p)):
+                self.hold_point = p.copy()
+                self.log.info("vehicle %s: in the air at %s: holding there during the handshake", self.id,
+                              np.round(p, 2).tolist())
+            if self.hold_point is not None and airborne:
                 sp = self.envelope.hold(self.hold_point, p)
             else:
                 sp = Setpoint.vel(np.zeros(3))
