@@ -32,3 +32,19 @@ def recv_stamped(sock: socket.socket, bufsize: int = MAX_DATAGRAM) -> tuple[byte
             return data, addr, (int.from_bytes(value[:8], "little", signed=True)
                                 + int.from_bytes(value[8:16], "little", signed=True) * 1e-9)
     return data, addr, None
+
+
+def drain(sock: socket.socket, limit: int, handle, bufsize: int = MAX_DATAGRAM) -> tuple[int, OSError | None]:
+    """Hand up to ``limit`` datagrams waiting on non-blocking ``sock`` to ``handle(data, addr,
+    arrival)``; returns (how many, the OSError that stopped the reading or None)."""
+    n = 0
+    while n < limit:
+        try:
+            data, addr, arrival = recv_stamped(sock, bufsize)
+        except (BlockingIOError, InterruptedError):
+            return n, None
+        except OSError as e:  # e.g. ICMP port unreachable reported on the socket
+            return n, e
+        n += 1
+        handle(data, addr, arrival)
+    return n, None

@@ -34,7 +34,7 @@ from ..config import BearingsConfig
 from ..core.bearing_wire import MAX_DATAGRAM, WireError, decode_frame
 from ..core.measurement import BearingMeasurement
 from ..signing import KeyFileError, read_private_file
-from ..udp import enable_arrival_stamps, recv_stamped
+from ..udp import drain, enable_arrival_stamps
 from .book import ArrivedFrame
 
 _CLOSED = object()
@@ -404,15 +404,12 @@ class UdpBearingSource:
         if now - self._drops_t > KERNEL_DROPS_EVERY_S:
             self._drops_t = now
             self.refresh_kernel_drops()
-        for _ in range(DRAIN_BATCH):
-            try:
-                data, addr, arrival = recv_stamped(sock, MAX_DATAGRAM + 1)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:  # e.g. ICMP port unreachable reported on the socket
-                self.stats["socket_errors"] += 1
-                return
-            self.datagram(data, addr, arrival if arrival is not None and self.clock is time.time else self.clock())
+        _, err = drain(sock, DRAIN_BATCH, self._arrived, MAX_DATAGRAM + 1)
+        if err is not None:
+            self.stats["socket_errors"] += 1
+
+    def _arrived(self, data: bytes, addr, arrival: float | None) -> None:
+        self.datagram(data, addr, arrival if arrival is not None and self.clock is time.time else self.clock())
 
     def refresh_kernel_drops(self) -> int:
         """``stats["kernel_drops"]``: datagrams the kernel dropped on a full receive buffer, over

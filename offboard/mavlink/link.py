@@ -19,7 +19,7 @@ from collections.abc import AsyncIterator, Iterable
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .. import signing as _signing
-from ..udp import enable_arrival_stamps, recv_stamped
+from .. import udp
 from .url import Endpoint, parse_url
 
 log = logging.getLogger(__name__)
@@ -197,7 +197,7 @@ class MavlinkLink:
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
                 except OSError:
                     pass
-                enable_arrival_stamps(sock)
+                udp.enable_arrival_stamps(sock)
                 sock.bind((host, ep.port if ep.scheme == "udpin" else ep.local_port))
                 sock.setblocking(False)
                 link._transport, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(link), sock=sock)
@@ -254,18 +254,10 @@ class MavlinkLink:
         """Read up to ``limit`` waiting datagrams while batching (else nothing); returns how many."""
         if not self._batched:
             return 0
-        sock, n = self._sock, 0
-        while n < limit:
-            try:
-                data, addr, arrival = recv_stamped(sock)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as e:  # e.g. ICMP port unreachable after a send to a dead peer
-                self._stats["rx_errors"] += 1
-                log.debug("MAVLink link %s: receive error %s", self.endpoint, e)
-                break
-            n += 1
-            self._on_datagram(data, addr, arrival)
+        n, err = udp.drain(self._sock, limit, self._on_datagram)
+        if err is not None:  # e.g. ICMP port unreachable after a send to a dead peer
+            self._stats["rx_errors"] += 1
+            log.debug("MAVLink link %s: receive error %s", self.endpoint, err)
         return n
 
     @property
