@@ -61,7 +61,9 @@ def _check(res: dict, far_rejoin_allowed: bool = False) -> None:
         # back (steps at the handshake's climb and at the switch to the law), never above the limit.
         assert rejoin["max_speed_setpoint_mps"] <= 3.0 + 1e-3, rejoin
         return _check_stop(res)
-    assert rejoin["max_speed_setpoint_mps"] < 2.0, rejoin  # no saturated jump (limit 3 m/s)
+    # no saturated jump (limit 3 m/s); on the simulator its estimate wander can carry the leader out of
+    # its position band after the first targets, so there only the limit holds
+    assert rejoin["max_speed_setpoint_mps"] < (3.0 + 1e-3 if far_rejoin_allowed else 2.0), rejoin
     _check_stop(res)
 
 
