@@ -7,6 +7,8 @@ from __future__ import annotations
 import socket
 import sys
 
+from .core import clock
+
 # SO_TIMESTAMPNS = SCM_TIMESTAMPNS = 35 on Linux; None elsewhere (no stamps: the reader's clock)
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 MAX_DATAGRAM = 65535
@@ -24,13 +26,14 @@ def enable_arrival_stamps(sock: socket.socket) -> bool:
 
 
 def recv_stamped(sock: socket.socket, bufsize: int = MAX_DATAGRAM) -> tuple[bytes, tuple, float | None]:
-    """One datagram of a non-blocking ``sock``: (data, sender address, arrival in UNIX s or None
-    when the kernel gave no stamp). Raises BlockingIOError when none is waiting, OSError as recvmsg."""
+    """One datagram of a non-blocking ``sock``: (data, sender address, arrival on
+    ``offboard.core.clock`` or None when the kernel gave no stamp). Raises BlockingIOError when
+    none is waiting, OSError as recvmsg."""
     data, anc, _, addr = sock.recvmsg(bufsize, 64)
     for level, kind, value in anc:
         if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
-            return data, addr, (int.from_bytes(value[:8], "little", signed=True)
-                                + int.from_bytes(value[8:16], "little", signed=True) * 1e-9)
+            return data, addr, clock.from_kernel(int.from_bytes(value[:8], "little", signed=True)
+                                                 + int.from_bytes(value[8:16], "little", signed=True) * 1e-9)
     return data, addr, None
 
 

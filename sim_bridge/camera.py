@@ -41,8 +41,10 @@ class CameraParams(ModelParams):
 class Camera:
     """Bearings for every vehicle of ``formation`` (vehicle k = agent ``formation.ids[k]``).
 
-    ``capture(t_wall, pos_true, q_true)``: takes a frame for every vehicle if a frame is due
-    (rate-gated: call it as often as you like); ``t_wall`` is UNIX seconds (the exposure time).
+    ``capture(t_wall, pos_true, q_true, stamp_offset)``: takes a frame for every vehicle if a frame
+    is due (rate-gated: call it as often as you like); ``t_wall`` is UNIX seconds (the exposure
+    time, on the simulator's schedule); the frames are stamped ``t_wall + stamp_offset`` (the
+    system clock's step: a camera stamps with the host's clock, stepped or not).
     ``due(t_wall)`` -> [(k, datagram)] frames whose latency has passed, oldest first.
     """
 
@@ -67,7 +69,7 @@ class Camera:
         eb = self._model.measure_edges(pos_true, q_true)
         return np.where(eb.seen[:, None], eb.vectors, np.array([1.0, 0.0, 0.0])), eb.seen
 
-    def capture(self, t_wall: float, pos_true: np.ndarray, q_true: np.ndarray) -> None:
+    def capture(self, t_wall: float, pos_true: np.ndarray, q_true: np.ndarray, stamp_offset: float = 0.0) -> None:
         P = self.params
         if not P.enabled:
             return
@@ -86,7 +88,7 @@ class Camera:
             sel = keep[a:b]
             if not sel.any() and not P.send_empty:
                 continue
-            data = encode(self.ids[k], t_wall, P.frame, self._nb_ids[a:b][sel], g[a:b][sel], sigma)
+            data = encode(self.ids[k], t_wall + stamp_offset, P.frame, self._nb_ids[a:b][sel], g[a:b][sel], sigma)
             heapq.heappush(self._heap, (release, self._seq, k, data))
             self._seq += 1
         self.frames_captured += 1

@@ -4,10 +4,10 @@ the setpoint DelayLine, the Camera, per-vehicle homes, and the camera's clock ep
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 
+from offboard.core import clock
 from sim_bridge.estimator import DelayParams, EstimateParams
 
 
@@ -29,7 +29,7 @@ class Parts:
         self.airborne = world.airborne_mask
         self.home_ned = world.home_ned
         self.home_lla = np.column_stack(world.home_geodetic())
-        self.epoch0 = time.time()
+        self.epoch0 = clock.now()  # sim time 0 on the step-free clock; frames are stamped on the system's
         self.camera = None
         if camera and world.camera.enabled:
             self.camera = world.make_camera(formation, np.random.default_rng(rng.integers(2**63)))
@@ -44,5 +44,5 @@ class Parts:
             return []
         if cam._next_t is None or t_wall >= cam._next_t - 1e-9:  # rate-gated inside; skip the attitude otherwise
             q, _ = self.fleet.attitude()
-            cam.capture(t_wall, self.fleet.pos, q)
+            cam.capture(t_wall, self.fleet.pos, q, clock.system_step())
         return cam.due(t_wall)

@@ -85,8 +85,8 @@ async def fly_swarm(sim, paths, port_plan, duration: float, start_at: float | No
     procs = [_run(p, "--port-offset", str(port_plan.offset), "--duration", str(duration), *extra) for p in paths]
     e_ready = None
     done = np.zeros(sim.n, bool)  # each vehicle's handshake seen complete (OFFBOARD, armed, climbed)
-    t0 = time.time()
-    samples = []  # (time, truth bearing error) while every daemon is still flying
+    t0 = time.monotonic()
+    samples = []  # (monotonic time, truth bearing error) while every daemon is still flying
     try:
         while any(p.poll() is None for p in procs):
             await asyncio.sleep(0.2)
@@ -94,8 +94,8 @@ async def fly_swarm(sim, paths, port_plan, duration: float, start_at: float | No
             if e_ready is None and done.all():  # the error when the last one got there
                 e_ready = truth_error(sim, sim.formation)
             if all(p.poll() is None for p in procs):
-                samples.append((time.time(), truth_error(sim, sim.formation)))
-            if time.time() > t0 + duration + 90:
+                samples.append((time.monotonic(), truth_error(sim, sim.formation)))
+            if time.monotonic() > t0 + duration + 90:
                 raise AssertionError("daemons did not finish")
         # the flight's end: the median over the last 8 s before the first daemon stopped
         # (robust to the estimate error's slow wander and to one noisy instant)

@@ -67,10 +67,16 @@ async def test_mavsdk_leader_flies_the_reference_and_holds_on_stop(port_plan, tm
         assert sim.mode(0) == "OFFBOARD" and sim.armed(0) and -sim.fleet.pos[0, 2] > 1.8  # climbed (truth; the EKF estimate differs by ~0.5 m)
         assert d.vehicle.state.mode == "OFFBOARD"  # the daemon's view: MAVSDK telemetry
         await asyncio.sleep(1.0)
-        x0, t0 = float(sim.fleet.pos[0, 0]), time.time()
+        # the daemon flies PX4's estimate: the truth moves with it plus the estimate's wander
+        # (the simulator's model: up to ~0.1 m/s over 4 s), so the daemon's view is judged
+        x0, t0 = float(d.vehicle.state.position[0]), time.monotonic()
+        truth_x0 = float(sim.fleet.pos[0, 0])
         await asyncio.sleep(4.0)
-        vx = (float(sim.fleet.pos[0, 0]) - x0) / (time.time() - t0)
-        assert abs(vx - V0) < 0.15, vx  # moves with the reference velocity
+        dt = time.monotonic() - t0
+        vx = (float(d.vehicle.state.position[0]) - x0) / dt
+        truth_vx = (float(sim.fleet.pos[0, 0]) - truth_x0) / dt
+        assert abs(vx - V0) < 0.1, vx  # moves with the reference velocity
+        assert abs(truth_vx - V0) < 0.3, truth_vx
 
         # a blocked event loop: MAVSDK keeps resending the last setpoint, the watchdog thread
         # replaces it by zero velocity + HOLD; the daemon re-enters OFFBOARD afterwards

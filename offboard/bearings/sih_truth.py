@@ -6,7 +6,7 @@ quaternion body FRD -> NED, vx/vy/vz cm/s NED) at 25 Hz from UDP 19450+i to 1941
 (PX4 stamps them with sysid i+1, as its other links; a different header sysid is counted, not
 trusted). ``TruthTable`` holds the per-vehicle state as numpy arrays; ``parse_datagram``,
 ``truth_sample`` and ``extrapolate`` are pure. SIH's ``time_usec`` is 0, so samples are stamped
-on arrival (``time.time()``).
+on arrival (``offboard.core.clock.now()``, UNIX s that never step).
 """
 
 from __future__ import annotations
@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 from collections import Counter
 from typing import Callable, Sequence
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from offboard.core import clock
 from offboard.core.geodesy import GeoReference
 
 TRUTH_BASE = 19410  # SIH instance i sends its display link to 19410+i
@@ -180,7 +180,7 @@ class SihTruthReceiver:
         if other_v2_frame(data, _HIL_STATE_QUATERNION):
             self.stats["truth_skipped"] += 1
             return
-        now = time.time() if now is None else now
+        now = clock.now() if now is None else now
         msgs, bad = parse_datagram(self._parsers[k], data)
         self.stats["truth_bad_data"] += bad
         for msg in msgs:

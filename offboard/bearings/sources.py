@@ -2,7 +2,7 @@
 
     async with UdpBearingSource("127.0.0.1", 15540, observer_id=1) as src:
         async for frame in src:          # frame: list[BearingMeasurement], one per datagram
-            book.ingest(frame, time.time(), attitude)
+            book.ingest(frame, clock.now(), attitude)
 
 ``start()`` binds/starts, ``close()`` stops and ends the iteration; ``__aiter__`` yields one list
 of measurements per camera frame (possibly empty: the camera is alive but saw nothing). A slow
@@ -24,13 +24,13 @@ import ipaddress
 import math
 import os
 import socket
-import time
 from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import AsyncIterator, Protocol, runtime_checkable
 
 from ..config import BearingsConfig
+from ..core import clock
 from ..core.bearing_wire import MAX_DATAGRAM, WireError, decode_frame
 from ..core.measurement import BearingMeasurement
 from ..signing import KeyFileError, read_private_file
@@ -269,7 +269,7 @@ class UdpBearingSource:
     def __init__(self, bind_host: str | None = None, port: int = 0, observer_id: int | None = None, *,
                  neighbours=None, max_age_s: float | None = None, max_future_s: float | None = None,
                  unit_tol: float = 1e-3, security: BearingFeedSecurity | None = None, queue_size: int = 64,
-                 clock=time.time):
+                 clock=clock.now):
         self.security = security or BearingFeedSecurity()
         self.bind_host = bind_host if bind_host is not None else self.security.host
         self._port = int(port)
@@ -280,7 +280,7 @@ class UdpBearingSource:
         self._allowed = _Allowed(self.security.allowed_senders)
         self._budget = _Budget(self.security.sender_rate_hz, self.security.unproven_rate_hz)
         self._last_seq: OrderedDict = OrderedDict()  # sender host -> last accepted seq
-        self.clock = clock
+        self.clock = clock  # offboard.core.clock.now (the kernel's stamps are brought onto it)
         self.stats: Counter = Counter()
         self.rejected_frames: Counter = Counter()
         self.rejected_bearings: Counter = Counter()
@@ -409,7 +409,7 @@ class UdpBearingSource:
             self.stats["socket_errors"] += 1
 
     def _arrived(self, data: bytes, addr, arrival: float | None) -> None:
-        self.datagram(data, addr, arrival if arrival is not None and self.clock is time.time else self.clock())
+        self.datagram(data, addr, arrival if arrival is not None and self.clock is clock.now else self.clock())
 
     def refresh_kernel_drops(self) -> int:
         """``stats["kernel_drops"]``: datagrams the kernel dropped on a full receive buffer, over
@@ -457,8 +457,10 @@ class UdpBearingSource:
         elif self.security.require_auth:
             return self._reject("unauthenticated", addr, "frame is not authenticated (bearings.require_auth)")
         try:
+            # the sender stamps with this host's system clock: its stamps come onto ours by its step
             wf = decode_frame(data, observer=self.observer_id, neighbours=self.neighbours, now=now,
-                              max_age_s=self.max_age_s, max_future_s=self.max_future_s, unit_tol=self.unit_tol)
+                              max_age_s=self.max_age_s, max_future_s=self.max_future_s, unit_tol=self.unit_tol,
+                              clock_offset=clock.system_step() if self.clock is clock.now else 0.0)
         except WireError as exc:
             return self._reject(exc.reason, addr, str(exc))
         except Exception as exc:  # never let one datagram stop the feed

@@ -12,7 +12,7 @@ about ``reference`` (default: the first position received) on PX4's spherical ea
 6371 km, as PX4's own lat/lon <-> local maps). Bearings do not depend on the reference; the
 flat-earth error grows with distance squared and stays below 1 cm within 300 m of it.
 Times: the vehicles' ``time_boot_ms`` is not UNIX time, so telemetry is stamped on arrival
-(``time.time()``) and positions are extrapolated to the exposure time with the reported velocity.
+(``offboard.core.clock.now()``, UNIX s that never step) and positions are extrapolated to the exposure time with the reported velocity.
 
 Sources (``positions``): "estimate" forms bearings from GLOBAL_POSITION_INT and ATTITUDE(_QUATERNION)
 (PX4's estimate); "truth" from the SIH display link's HIL_STATE_QUATERNION (sih_truth.py), as a
@@ -41,6 +41,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from ..formation import Formation
 from offboard.core.geodesy import GeoReference
 from offboard.core.ports import PortPlan
+from ..core import clock
 from ..core import rotation as att
 from offboard.core.camera_model import CameraFrame, CameraModel, CameraParams
 from offboard.core.measurement import BearingMeasurement
@@ -229,7 +230,7 @@ class SitlVirtualCamera:
                 if self.truth is not None:
                     self.truth.close()
                 raise
-        self._started = time.time()
+        self._started = clock.now()
         if self.reference is not None:
             self._reference_known("--ref")
         self._task = asyncio.create_task(self._run(), name="virtual-camera")
@@ -268,7 +269,7 @@ class SitlVirtualCamera:
     # ------------------------------------------------------------ telemetry in
     def handle_datagram(self, data: bytes, addr, now: float | None = None) -> None:
         """Parse one GCS-link datagram (never raises; bad data is counted)."""
-        now = time.time() if now is None else now
+        now = clock.now() if now is None else now
         self.stats["datagrams"] += 1
         msgs, bad = parse_datagram(self._parser, data)
         self.stats["bad_data"] += bad
@@ -376,7 +377,7 @@ class SitlVirtualCamera:
 
     def tick(self, t: float | None = None) -> list[CameraFrame]:
         """Expose one frame for every vehicle at ``t`` and deliver it (after ``latency_s``)."""
-        t = time.time() if t is None else t
+        t = clock.now() if t is None else t
         if self.recorder is not None:
             self.recorder.maybe_flush()
         frames = self.frames_at(t)
@@ -394,7 +395,8 @@ class SitlVirtualCamera:
             self.stats["bearings"] += len(fr.ids)
             if self.send and self._out is not None and fr.observer in self.send_ports:
                 try:
-                    self._out.sendto(fr.encode(t), (self.send_host, self.send_ports[fr.observer]))
+                    self._out.sendto(fr.encode(t + clock.system_step()),  # stamped on the system clock
+                                     (self.send_host, self.send_ports[fr.observer]))
                 except OSError:
                     self.stats["send_errors"] += 1
             if fr.observer == self.observer and self._queue is not None:
@@ -418,16 +420,16 @@ class SitlVirtualCamera:
 
     def seen(self, now: float | None = None) -> int:
         """Vehicles with a fresh estimate (GLOBAL_POSITION_INT)."""
-        now = time.time() if now is None else now
+        now = clock.now() if now is None else now
         return int(np.sum(now - self._t_pos <= self.max_telemetry_age_s))
 
     def seen_truth(self, now: float | None = None) -> int:
-        now = time.time() if now is None else now
+        now = clock.now() if now is None else now
         return 0 if self.truth is None else int(np.sum(self.truth.seen(now, self.max_telemetry_age_s)))
 
     def offsets(self, now: float | None = None) -> np.ndarray:
         """|estimate - truth| (m) at ``now`` of every vehicle with both fresh (NaN otherwise)."""
-        now = time.time() if now is None else now
+        now = clock.now() if now is None else now
         if self.truth is None or self.reference is None:
             return np.full(self.formation.n, np.nan)
         est, p_est = extrapolate(self._pos, self._vel, self._t_pos, now, self.max_telemetry_age_s,
@@ -438,7 +440,7 @@ class SitlVirtualCamera:
 
     def truth_problem(self, now: float | None = None) -> str | None:
         """One line naming the truth ports that stayed silent ``NO_TRUTH_AFTER_S`` after start."""
-        now = time.time() if now is None else now
+        now = clock.now() if now is None else now
         if self.truth is None or not np.isfinite(self._started) or now - self._started < NO_TRUTH_AFTER_S:
             return None
         silent = [(self.formation.ids[k], p) for k, p in enumerate(self.truth.ports)

@@ -165,13 +165,15 @@ def _parse(data) -> dict:
 
 def decode_frame(data: bytes, *, observer: int | None = None, neighbours=None, now: float | None = None,
                  max_age_s: float | None = None, max_future_s: float | None = None,
-                 unit_tol: float = 1e-3) -> WireFrame:
+                 unit_tol: float = 1e-3, clock_offset: float = 0.0) -> WireFrame:
     """Decode and validate one datagram.
 
     ``observer``: the frame's ``vehicle`` must be this id ("wrong_observer"); ``neighbours``:
     bearings to other ids are rejected ("unknown_neighbour"); ``now`` (UNIX s) with
     ``max_age_s`` / ``max_future_s``: stamps older / further ahead are rejected ("stale" /
     "future"), for the frame's ``t`` and every bearing's own ``t``. None skips that check.
+    ``clock_offset``: subtracted from every stamp first (the sender's clock minus the one of
+    ``now``; ``offboard.core.clock.system_step()`` for a sender on this host's system clock).
     """
     msg = _parse(data)
     vehicle = msg.get("vehicle")
@@ -180,6 +182,7 @@ def decode_frame(data: bytes, *, observer: int | None = None, neighbours=None, n
     t = _to_float(msg.get("t"))
     if t is None or not math.isfinite(t):
         raise WireError(f"t: must be a finite number (UNIX s), got {msg.get('t')!r:.40}", "bad_timestamp")
+    t -= clock_offset
     frame = msg.get("frame")
     if frame not in FRAMES:
         raise WireError(f"frame: must be one of {FRAMES}, got {frame!r:.40}", "bad_frame")
@@ -198,7 +201,8 @@ def decode_frame(data: bytes, *, observer: int | None = None, neighbours=None, n
         raise WireError(f"t: {t - now:.3f} s ahead of now (max {max_future_s})", "future")
     if now is not None and max_age_s is not None and now - t > max_age_s:
         raise WireError(f"t: {now - t:.3f} s old (max {max_age_s})", "stale")
-    ms, rejected = _bearings(items, vehicle, frame, t, neighbours, now, max_age_s, max_future_s, unit_tol)
+    ms, rejected = _bearings(items, vehicle, frame, t, neighbours, now, max_age_s, max_future_s, unit_tol,
+                             clock_offset)
     return WireFrame(vehicle, t, frame, ms, rejected, seq)
 
 
@@ -266,7 +270,7 @@ def _value_problem(vehicle, nid, u, ts, sigma, cov, known, now, max_age_s, max_f
     return None
 
 
-def _bearings(items, vehicle, frame, t, neighbours, now, max_age_s, max_future_s, unit_tol):
+def _bearings(items, vehicle, frame, t, neighbours, now, max_age_s, max_future_s, unit_tol, clock_offset=0.0):
     rejected: list[Rejection] = []
     valid = []  # (index, id, u, t, sigma, cov, predicted)
     known = None if neighbours is None else (neighbours if isinstance(neighbours, (set, frozenset))
@@ -277,7 +281,7 @@ def _bearings(items, vehicle, frame, t, neighbours, now, max_age_s, max_future_s
             rejected.append(s)
             continue
         nid, u, ts, sigma, cov, pred = s
-        ts = t if ts is None else ts  # no own "t": the frame's
+        ts = t if ts is None else ts - clock_offset  # no own "t": the frame's
         why = _value_problem(vehicle, nid, u, ts, sigma, cov, known, now, max_age_s, max_future_s, unit_tol)
         if why:
             rejected.append(Rejection(k, nid, *why))

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.setpoint import SetpointError
+from ..core import clock
 from ..reference import LeaderTracker
 from ..safety import Mode
 from ..tasks import beside
@@ -33,7 +34,7 @@ class Perf:
         self.ring = np.zeros(size)  # arrival (kernel stamp) -> sendto
         self.ring_in = np.zeros(size)  # dequeue in the bearing task -> sendto (this process's own part)
         self.n = 0
-        self.pending: list[tuple[float, float]] = []  # (arrival, dequeue) (time.time()) of frames not yet acted on
+        self.pending: list[tuple[float, float]] = []  # (arrival, dequeue) (clock.now()) of frames not yet acted on
         self.cpu0 = self.wall0 = None  # at the first FLYING tick
         self.cpu1 = self.wall1 = None  # at the last tick
         self.ticks = 0  # FLYING ticks
@@ -147,7 +148,7 @@ async def _ticks(d, watch: asyncio.Task, loop, t0: float) -> str:
         d.vehicle.drain()  # the telemetry that arrived since the last wake-up (batched receive)
         if d.stop.is_set():
             return "stop"
-        now = time.time()
+        now = clock.now()
         tm = d.mission_time(now)
         if d.duration is not None and tm is not None and tm >= d.duration:
             d.log.info("vehicle %s: --duration %.1f s reached", d.id, d.duration)
@@ -217,7 +218,7 @@ async def _frame_or_deadline(d, loop, earliest: float, deadline: float) -> None:
 
 
 def _enter_flying_state(d) -> None:
-    tm = d.mission_time(time.time())
+    tm = d.mission_time(clock.now())
     if tm is None or tm < 0:
         d.transition(Mode.WAIT_START, "in the air; holding until the mission start"
                      + ("" if d.start_at is None else f" at {d.start_at:.3f}"))
@@ -298,5 +299,5 @@ def tick(d, mono: float, now: float, tm: float | None) -> None:
     except SetpointError as exc:  # cannot happen after the envelope; logged, never sent
         d.log.error("vehicle %s: setpoint refused: %s", d.id, exc)
     if d.perf is not None:
-        d.perf.setpoint_out(time.time(), mode == Mode.FLYING)
+        d.perf.setpoint_out(clock.now(), mode == Mode.FLYING)
     d.row(now, tm, snap, safe, (v0, alpha, ehat))

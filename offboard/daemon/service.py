@@ -28,6 +28,7 @@ import numpy as np
 
 from ..bearings.book import BearingBook
 from ..config import DroneConfig
+from ..core import clock
 from ..control import EdgeSet
 from .compile_cache import build_controller
 from ..core.setpoint import Setpoint, SetpointError
@@ -70,7 +71,9 @@ async def first_of(factories: dict, timeout: float | None = None) -> dict:
 class Daemon:
     """Fly one vehicle of a formation from its DroneConfig.
 
-    ``start_at``: shared mission start (UNIX s), overriding the config's ``start.time``;
+    ``start_at``: shared mission start (UNIX s, system clock), overriding the config's ``start.time``;
+    read onto ``offboard.core.clock`` once, here: a later step of the system clock moves neither
+    the start nor the mission time (every time inside the daemon is on that clock);
     ``duration``: seconds of mission time after which the daemon stops (on-stop action);
     ``stop``: an asyncio.Event that ends the flight the same way (signals set it).
     """
@@ -81,7 +84,8 @@ class Daemon:
         self.cfg = cfg
         self.id = cfg.vehicle.id
         self.log = logger or logging.getLogger(f"offboard.daemon.{self.id}")
-        self.start_at = start_at if start_at is not None else cfg.start.time
+        start = start_at if start_at is not None else cfg.start.time
+        self.start_at = None if start is None else clock.from_system(start)
         self.duration = duration
         self.stop = stop or asyncio.Event()
         self.period = 1.0 / cfg.control.rate_hz
@@ -115,7 +119,7 @@ class Daemon:
     # ------------------------------------------------------------------ helpers
 
     def transition(self, new: Mode, reason: str) -> None:
-        self.note(self.sup.to(time.time(), new, reason))
+        self.note(self.sup.to(clock.now(), new, reason))
 
     def note(self, tr) -> None:
         """Log a transition once, and put it in the next flight-log row's ``event``."""
@@ -150,7 +154,7 @@ class Daemon:
 
     async def _bearing_task(self, source) -> None:
         async for frame in source:
-            t_in = time.time()
+            t_in = clock.now()
             if self.perf is not None:  # from the datagram's arrival (kernel stamp) where the source has it
                 self.perf.frame_in(getattr(frame, "arrival", None) or t_in, t_in)
             self.vehicle.drain()  # the attitude up to this frame (batched receive)
@@ -166,9 +170,25 @@ class Daemon:
                     self.log.warning("%s (further drops of this kind only counted)", rep.first_problem)
 
     async def _logger_task(self) -> None:
+        step = clock.system_step()
         while True:
             await asyncio.sleep(self.cfg.log.flush_s)
+            step = self.watch_system_clock(step)
             self.record.flush()
+
+    CLOCK_STEP_S = 0.5  # a change of the system clock's step larger than this is reported
+
+    def watch_system_clock(self, last: float) -> float:
+        """Log (and put in the flight log) a step of the system clock since ``last``; returns the
+        step now. Nothing else reacts: every time inside the daemon is on offboard.core.clock."""
+        step = clock.system_step()
+        if abs(step - last) > self.CLOCK_STEP_S:
+            text = (f"system clock stepped {step - last:+.3f} s; the daemon's clock did not (mission time, "
+                    f"ages and the start are unaffected; stamps from this host are corrected)")
+            self.log.warning("vehicle %s: %s", self.id, text)
+            self.record.note("clock_step: " + text)
+            return step
+        return last
 
     # ------------------------------------------------------------------ main phases
 
@@ -268,7 +288,7 @@ class Daemon:
         """Link lost: nothing is streamed; wait for a *fresh* HEARTBEAT of the autopilot (one
         received after the loss was declared)."""
         self.sender.stop()
-        lost_at = time.time()
+        lost_at = clock.now()
         while not self.stop.is_set():
             st = self.vehicle.state
             if st.heartbeat_time > lost_at:
@@ -300,7 +320,7 @@ class Daemon:
                 if hs != "ok":
                     break
                 if first and self.start_at is None:
-                    self.start_at = time.time()  # no shared start: start when ready
+                    self.start_at = clock.now()  # no shared start: start when ready
                 first = False
                 result = await fly(self)
                 if result == "link_lost":
@@ -319,7 +339,7 @@ class Daemon:
                 self.sender.stop()
             await stop_action(self)
             if self.vehicle is not None:
-                self.row(time.time(), self.mission_time(time.time()), force=True)
+                self.row(clock.now(), self.mission_time(clock.now()), force=True)
             raise _Finished()
 
     # ------------------------------------------------------------------ entry point

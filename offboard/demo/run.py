@@ -16,6 +16,7 @@ import numpy as np
 
 from ..configfile import ConfigError
 from ..formation import Formation
+from offboard.core import clock
 from offboard.core.ports import PortPlan
 from .processes import Swarm, children_cpu_seconds, proc_cpu_seconds, self_cpu_seconds
 from .report import Trace, agent_bearing_errors, report
@@ -94,7 +95,8 @@ async def fly(args, formation: Formation, fpath: Path, out: Path, offset: int, s
     except OSError as exc:
         raise DemoError(f"{exc} (another program took a port after the check; run again)") from None
     async with _Stopping(sim):
-        start_at = time.time() + lead
+        start_at = time.time() + lead  # for the daemons' --start-at (system clock, UNIX s)
+        start = clock.from_system(start_at)  # the same instant on the step-free clock used here
         try:
             for a in ids:
                 argv = [*DAEMON_COMMAND, str(by_id[a]), "--start-at", f"{start_at:.3f}", "--duration", f"{args.duration:g}"]
@@ -102,14 +104,14 @@ async def fly(args, formation: Formation, fpath: Path, out: Path, offset: int, s
                 await asyncio.sleep(LAUNCH_STAGGER_S)  # spread the imports' CPU burst (~1.5 CPU-s each)
             status.message(f"offboard demo: {n} daemons started (ports offset {offset}); formation start in "
                            f"{lead:.0f} s, then {args.duration:g} s of formation flight")
-            end_by = start_at + args.duration
+            end_by = start + args.duration
             next_status = 0.0
             period = 1.0 / SAMPLE_HZ
             tick = time.monotonic()
             while True:
-                now = time.time()
+                now = clock.now()
                 # the simulator's own clock on the UNIX time line (lags `now` if it fell behind)
-                samples_t.append(sim.wall_time(sim.t) - start_at)
+                samples_t.append(sim.wall_time(sim.t) - start)
                 samples_p.append(sim.fleet.pos.copy())
                 samples_v.append(sim.fleet.vel.copy())
                 lags.append(now - sim.wall_time(sim.t))  # simulator clock behind the wall clock, s
@@ -123,7 +125,7 @@ async def fly(args, formation: Formation, fpath: Path, out: Path, offset: int, s
                     errs = agent_bearing_errors(f_ned, samples_p[-1][None])[0]
                     w = sim_clock[-min(len(sim_clock), 11)]  # the last second
                     rt = (sim_clock[-1][1] - w[1]) / (sim_clock[-1][0] - w[0]) if sim_clock[-1][0] > w[0] else 1.0
-                    status.show(now - start_at, [sim.mode(k) for k in range(n)], [sim.armed(k) for k in range(n)],
+                    status.show(now - start, [sim.mode(k) for k in range(n)], [sim.armed(k) for k in range(n)],
                                 samples_p[-1], errs, rt)
                 bad = swarm.failed()
                 if bad:

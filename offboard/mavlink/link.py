@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from .. import signing as _signing
 from .. import udp
+from ..core import clock
 from .url import Endpoint, parse_url
 
 log = logging.getLogger(__name__)
@@ -358,7 +359,7 @@ class MavlinkLink:
             self.unsubscribe(q)
 
     def _on_datagram(self, data: bytes, addr, arrival: float | None = None) -> None:
-        """One datagram from ``addr``; ``arrival``: its kernel receive stamp (UNIX s), else now."""
+        """One datagram from ``addr``; ``arrival``: its kernel receive stamp (on offboard.core.clock), else now."""
         self._stats["datagrams"] += 1
         data = self._peek(data, addr, arrival)
         if not data:
@@ -393,7 +394,7 @@ class MavlinkLink:
                 skipped = True
                 self.skipped_by_id[msg_id] = self.skipped_by_id.get(msg_id, 0) + 1
                 if self._skip_listeners and self.peers.get(sysid) == addr:
-                    now = now or time.time()
+                    now = now or clock.now()
                     for fn in self._skip_listeners:
                         fn(sysid, now)
             i += size
@@ -430,7 +431,7 @@ class MavlinkLink:
 
     def _dispatch(self, msgs: list, addr=None, now: float | None = None) -> int:
         good = 0
-        now = time.time() if now is None else now
+        now = clock.now() if now is None else now
         for m in msgs:
             name = m.get_type()
             if name == "BAD_DATA":

@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from .setpoints import SetpointError, SetpointSender, checked, vec3
+from ..core import clock
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +236,7 @@ class MavsdkVehicle:
         async def modes():
             async for m in t.subscribe_flight_mode():
                 st.mode = mavsdk_mode_name(m)
-                st.heartbeat_time = time.time()
+                st.heartbeat_time = clock.now()
                 st.heartbeats += 1
 
         async def armed():
@@ -247,11 +248,11 @@ class MavsdkVehicle:
                 p, v = pv.position, pv.velocity
                 st.position = np.array([p.north_m, p.east_m, p.down_m])
                 st.velocity = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
-                st.position_time = time.time()
+                st.position_time = clock.now()
 
         async def attitude():
             async for q in t.subscribe_attitude_quaternion():
-                now = time.time()
+                now = clock.now()
                 att = np.array([q.w, q.x, q.y, q.z], float)
                 if np.all(np.isfinite(att)):
                     st.attitude, st.attitude_time = att, now
@@ -259,7 +260,7 @@ class MavsdkVehicle:
 
         async def texts():
             async for s in t.subscribe_status_text():
-                st.statustext.append((time.time(), getattr(s.type, "name", s.type), s.text))
+                st.statustext.append((clock.now(), getattr(s.type, "name", s.type), s.text))
                 if self._texts.full():
                     self._texts.get_nowait()
                 self._texts.put_nowait(s.text)

@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from .link import MavlinkLink, is_autopilot_heartbeat, rx_time, send_heartbeats
 from .signing import describe as describe_signing, rejections
 from ..core.rotation import AttitudeHistory, attitude_of
+from ..core import clock
 
 log = logging.getLogger(__name__)
 
@@ -105,7 +106,7 @@ def decode_param(value: float, param_type: int) -> float | int:
 
 @dataclass
 class VehicleState:
-    """What the vehicle last told us. Times are UNIX receive times (``time.time()``)."""
+    """What the vehicle last told us. Times are receive times on ``offboard.core.clock`` (UNIX s that never step)."""
 
     sysid: int
     mode: str | None = None
@@ -141,14 +142,14 @@ class VehicleState:
         return -float(self.position[2])
 
     def heartbeat_age(self, now: float | None = None) -> float:
-        return (time.time() if now is None else now) - self.heartbeat_time
+        return (clock.now() if now is None else now) - self.heartbeat_time
 
     def link_age(self, now: float | None = None) -> float:
         """Seconds since the autopilot last sent anything (link receive health). Not the HEARTBEAT
         alone: a lockstep SITL slowed by a loaded machine sends its 1 Hz HEARTBEAT in *its* time,
         seconds apart in wall time, while its telemetry streams keep coming."""
         last = self.rx_time if self.rx_time == self.rx_time else self.heartbeat_time
-        return (time.time() if now is None else now) - last
+        return (clock.now() if now is None else now) - last
 
     def update(self, msg) -> None:
         name = msg.get_type()
