@@ -78,3 +78,42 @@ def test_bearing_pd_integrates_its_acceleration_and_winds_back_to_what_was_sent(
     sp, st2 = decide(pol, Situation(Mode.FLYING, np.full(3, np.nan), np.full(3, np.nan), 0.1, u=u), State())
     assert np.allclose(st2.v_cmd, 0.1 * u)  # unknown velocity: the integrator starts from zero
     assert after_envelope(State(), safe).v_cmd is None  # nothing to wind back without an integrator
+
+
+def _px4_hold(pol: Policy, bias: np.ndarray, seconds: float, dt: float = 0.02, kp_px4: float = 0.95):
+    """A leader on PX4's proportional position hold (MPC_XY_P) whose EKF velocity is off its
+    position's rate by ``bias``: PX4 makes its velocity *estimate* follow the command, so the
+    estimated position moves at command - bias. Returns the estimated positions and the last state."""
+    p, st, ps = np.array([0.0, 0.0, -5.0]), State(), []
+    target = np.array([0.0, 0.0, -5.0])
+    for _ in range(int(seconds / dt)):
+        sp, st = decide(pol, Situation(Mode.FLYING, p, np.zeros(3), dt, p_ref=target, v0=np.zeros(3)), st)
+        v_cmd = kp_px4 * (sp.position - p) + sp.velocity
+        p = p + (v_cmd - bias) * dt
+        ps.append(p.copy())
+    return np.array(ps), st
+
+
+def test_leader_hold_integral_removes_px4s_offset_from_its_velocity_estimate_drift():
+    bias = np.array([0.0, -0.45, 0.0])  # as on PX4 SIH after the climb (docs/px4-sitl.md, "Leader hold")
+    ps0, st0 = _px4_hold(leader(leader_ki=0.0), bias, 15.0)
+    ps1, st1 = _px4_hold(leader(leader_ki=0.3), bias, 15.0)
+    assert abs(ps0[-1, 1] + bias[1] / 0.95) < 0.01 and st0.p_int is not None and np.all(st0.p_int == 0)
+    assert np.max(np.abs(ps1[-50:, 1])) < 0.05  # the integral has taken the drift over
+    assert np.allclose(st1.p_int, bias, atol=0.02)
+    assert np.max(np.abs(ps1[:, 1])) < 0.5  # and the transient stays within PX4's own offset
+    # saturated: a drift beyond LEADER_INTEGRAL_MAX_MPS is only partly taken over, never wound up
+    _, st2 = _px4_hold(leader(leader_ki=0.3), np.array([0.0, 2.0, 0.0]), 30.0)
+    assert np.linalg.norm(st2.p_int[:2]) == pytest.approx(0.6)
+
+
+def test_leader_hold_integral_resets_when_it_leaves_the_position_hold():
+    pol = leader(leader_ki=0.3)
+    st = State(p_int=np.array([0.2, -0.1, 0.0]))
+    sp, st1 = decide(pol, Situation(Mode.FLYING, P, V, 0.02, p_ref=P + [0.5, 0, 0], v0=np.zeros(3)), st)
+    assert sp.kind == "position_velocity" and np.allclose(sp.velocity, [0.2 + 0.3 * 0.5 * 0.02, -0.1, 0.0])
+    far = P + [3.0, 0, 0]
+    sp, st2 = decide(pol, Situation(Mode.FLYING, P, V, 0.02, p_ref=far, v0=np.zeros(3)), st1)
+    assert sp.kind == "velocity" and st2.p_int is None
+    _, st3 = decide(pol, Situation(Mode.HOLD_BEARINGS, P, V, 0.02, hold=P), st1)
+    assert st3.p_int is None

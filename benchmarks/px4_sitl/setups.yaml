@@ -75,3 +75,8 @@ laws:
   px4_acceleration:
     law: ndo_px4
     setpoint: acceleration
+  px4_velocity_no_leader_i:
+    # ablation: the leaders on PX4's position hold alone (no integral on their error)
+    law: ndo_px4
+    setpoint: velocity
+    extra: {control: {leader_ki: 0.0}}

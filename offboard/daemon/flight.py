@@ -246,7 +246,7 @@ def tick(d, mono: float, now: float, tm: float | None) -> None:
     if d.sup.mode == Mode.WAIT_START and tm is not None and tm >= 0:
         d.transition(Mode.FLYING, "mission start")
         d.ctrl.reset(v[None, :] if _finite(v) else None)
-        ls.policy = policy.State()
+        ls.policy = policy.State(p_int=ls.policy.p_int)  # a leader's hold goes on at the same point
     if not cfg.is_leader:
         before = d.sup.mode
         d.note(d.sup.bearings(now, snap.n_valid))

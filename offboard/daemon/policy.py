@@ -7,6 +7,11 @@ passes the result through the safety envelope and then ``after_envelope`` (anti-
 - WAIT_START: a leader with a start position goes there (PX4's position+velocity setpoint within
   ``position_range_m`` if the vehicle supports it, else ``leader_kp * (start - p)``); everyone
   else holds where the handshake left it.
+- A leader on PX4's position hold adds ``state.p_int`` to the velocity feed-forward: the integral
+  of ``leader_ki`` times its horizontal position error, within ``LEADER_INTEGRAL_MAX_MPS``, reset
+  whenever it leaves the position hold. PX4's position loop is proportional only, and its EKF's
+  velocity drifts from its position's rate by ~0.5 m/s for seconds, which PX4 follows: its hold
+  stays 0.3-0.9 m off the setpoint in its own estimate (docs/px4-sitl.md, "Leader hold").
 - HOLD_BEARINGS: hold the hold point.
 - FLYING, leader: p_ref(t) + v0(t) as a position+velocity setpoint within ``position_range_m``,
   else the velocity law ``v0 + leader_kp * (p_ref - p)``.
@@ -25,6 +30,7 @@ from ..core.setpoint import Setpoint
 from ..safety import Envelope, Mode
 
 LEADER_POSITION_RANGE_M = 2.0  # leaders use PX4's position hold only this close to their reference
+LEADER_INTEGRAL_MAX_MPS = 0.6  # the leader hold's integral velocity, horizontal norm
 
 
 @dataclass(frozen=True)
@@ -34,6 +40,7 @@ class Policy:
     is_leader: bool
     envelope: Envelope
     leader_kp: float = 1.0  # 1/s
+    leader_ki: float = 0.0  # 1/s^2: integral of the horizontal error in PX4's position hold
     leader_setpoint: str = "position"  # "position": pos_vel near the reference; "velocity": never
     follower_setpoint: str = "velocity"  # or "acceleration"
     position_setpoints: bool = True  # the vehicle's capability (MAVSDK: False)
@@ -65,6 +72,20 @@ class Situation:
 @dataclass(frozen=True)
 class State:
     v_cmd: np.ndarray | None = None  # bearing_pd in velocity mode: the integrated command
+    p_int: np.ndarray | None = None  # a leader in PX4's position hold: the integral velocity (3,)
+
+
+def _hold_with_integral(pol: Policy, target, v_ff, p, dt: float, state: State) -> tuple[Setpoint, State]:
+    """PX4's position hold at ``target`` with ``v_ff`` plus the integral of the horizontal error."""
+    i = np.zeros(3) if state.p_int is None else state.p_int
+    if pol.leader_ki > 0 and dt > 0:
+        e = np.asarray(target, float) - p
+        i = i.copy()
+        i[:2] += pol.leader_ki * e[:2] * dt
+        norm = float(np.hypot(i[0], i[1]))
+        if norm > LEADER_INTEGRAL_MAX_MPS:
+            i[:2] *= LEADER_INTEGRAL_MAX_MPS / norm
+    return Setpoint.pos_vel(target, np.asarray(v_ff, float) + i), State(state.v_cmd, i)
 
 
 def decide(pol: Policy, x: Situation, state: State) -> tuple[Setpoint, State]:
@@ -72,17 +93,17 @@ def decide(pol: Policy, x: Situation, state: State) -> tuple[Setpoint, State]:
     if x.mode == Mode.WAIT_START:
         if pol.is_leader and pol.start_position is not None:
             target = np.asarray(pol.start_position, float)
-            if pol._near(target, p):
-                return Setpoint.pos_vel(target, np.zeros(3)), state  # PX4's position loop holds the start
-            return Setpoint.vel(pol.leader_kp * (target - p)), state
-        return pol.envelope.hold(x.hold if x.hold is not None else p, p), state
+            if pol._near(target, p):  # PX4's position loop holds the start
+                return _hold_with_integral(pol, target, np.zeros(3), p, x.dt, state)
+            return Setpoint.vel(pol.leader_kp * (target - p)), State(state.v_cmd)
+        return pol.envelope.hold(x.hold if x.hold is not None else p, p), State(state.v_cmd)
     if x.mode != Mode.FLYING:
-        return pol.envelope.hold(x.hold if x.hold is not None else p, p), state
+        return pol.envelope.hold(x.hold if x.hold is not None else p, p), State(state.v_cmd)
     if pol.is_leader:
         if pol._near(x.p_ref, p):
-            return Setpoint.pos_vel(x.p_ref, x.v0), state
+            return _hold_with_integral(pol, x.p_ref, x.v0, p, x.dt, state)
         # far from the reference (or asked): the saturated velocity law brings it back
-        return Setpoint.vel(x.v0 + pol.leader_kp * (x.p_ref - np.asarray(p, float))), state
+        return Setpoint.vel(x.v0 + pol.leader_kp * (x.p_ref - np.asarray(p, float))), State(state.v_cmd)
     if pol.follower_setpoint == "acceleration":
         return Setpoint.acc(x.u), state
     if x.velocity_command is not None:  # ndo_backstepping (v0 + alpha), ndo_px4, bearing_plain
@@ -98,5 +119,5 @@ def decide(pol: Policy, x: Situation, state: State) -> tuple[Setpoint, State]:
 def after_envelope(state: State, safe: Setpoint) -> State:
     """Anti-windup: the integrated command follows what the envelope let through."""
     if state.v_cmd is not None and safe.velocity is not None:
-        return State(safe.velocity.copy())
+        return State(safe.velocity.copy(), state.p_int)
     return state

@@ -100,6 +100,7 @@ class Daemon:
         start = cfg.reference_config.start_position
         self.policy = policy.Policy(
             is_leader=cfg.is_leader, envelope=self.envelope, leader_kp=cfg.control.leader_kp,
+            leader_ki=cfg.control.leader_ki,
             leader_setpoint=cfg.control.leader_setpoint, follower_setpoint=cfg.control.setpoint,
             start_position=None if start is None else np.asarray(start, float))
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
