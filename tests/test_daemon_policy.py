@@ -117,3 +117,8 @@ def test_leader_hold_integral_resets_when_it_leaves_the_position_hold():
     assert sp.kind == "velocity" and st2.p_int is None
     _, st3 = decide(pol, Situation(Mode.HOLD_BEARINGS, P, V, 0.02, hold=P), st1)
     assert st3.p_int is None
+    # a moving reference: PX4's loop lags it and an integral of the lag would overshoot (the
+    # sinusoid of tests/test_daemon_modes.py), so only v0 is fed forward
+    v0 = np.array([0.3, 0.1, 0.0])
+    sp, st4 = decide(pol, Situation(Mode.FLYING, P, V, 0.02, p_ref=P + [0.5, 0, 0], v0=v0), st1)
+    assert sp.kind == "position_velocity" and np.allclose(sp.velocity, v0) and st4.p_int is None

@@ -8,8 +8,9 @@ passes the result through the safety envelope and then ``after_envelope`` (anti-
   ``position_range_m`` if the vehicle supports it, else ``leader_kp * (start - p)``); everyone
   else holds where the handshake left it.
 - A leader on PX4's position hold adds ``state.p_int`` to the velocity feed-forward: the integral
-  of ``leader_ki`` times its horizontal position error, within ``LEADER_INTEGRAL_MAX_MPS``, reset
-  whenever it leaves the position hold. PX4's position loop is proportional only, and its EKF's
+  of ``leader_ki`` times its horizontal position error, within ``LEADER_INTEGRAL_MAX_MPS``, while
+  its reference is at rest (``LEADER_INTEGRAL_AT_REST_MPS``), reset whenever it leaves the
+  position hold or the reference moves. PX4's position loop is proportional only, and its EKF's
   velocity drifts from its position's rate by ~0.5 m/s for seconds, which PX4 follows: its hold
   stays 0.3-0.9 m off the setpoint in its own estimate (docs/px4-sitl.md, "Leader hold").
 - HOLD_BEARINGS: hold the hold point.
@@ -31,6 +32,7 @@ from ..safety import Envelope, Mode
 
 LEADER_POSITION_RANGE_M = 2.0  # leaders use PX4's position hold only this close to their reference
 LEADER_INTEGRAL_MAX_MPS = 0.6  # the leader hold's integral velocity, horizontal norm
+LEADER_INTEGRAL_AT_REST_MPS = 0.05  # the integral acts only while the reference is at rest (|v0| below)
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,8 @@ class State:
 
 def _hold_with_integral(pol: Policy, target, v_ff, p, dt: float, state: State) -> tuple[Setpoint, State]:
     """PX4's position hold at ``target`` with ``v_ff`` plus the integral of the horizontal error."""
+    if float(np.linalg.norm(v_ff)) > LEADER_INTEGRAL_AT_REST_MPS:  # tracking a moving reference: PX4's
+        return Setpoint.pos_vel(target, v_ff), State(state.v_cmd)   # loop lags it, an integral would overshoot
     i = np.zeros(3) if state.p_int is None else state.p_int
     if pol.leader_ki > 0 and dt > 0:
         e = np.asarray(target, float) - p
