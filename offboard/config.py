@@ -87,9 +87,10 @@ class ControlConfig:
     gains: dict = spec(factory=dict, doc="overrides of the law's gains (offboard/control/gains.py); defaults: "
                                          "the daemon's gains, docs/daemon.md")
     leader_kp: float = spec(1.0, ge=0, doc="leader position feedback gain on its reference, 1/s")
-    leader_ki: float = spec(0.3, ge=0, le=2.0, doc="leaders in PX4's position hold: integral gain on the "
-                                                    "horizontal position error, added to the velocity "
-                                                    "feed-forward (at most 0.6 m/s), 1/s^2; 0 = PX4's hold alone")
+    leader_ki: float = spec(0.0, ge=0, le=2.0, doc="leaders in PX4's position hold, reference at rest: integral "
+                                                    "gain on the horizontal position error, added to the velocity "
+                                                    "feed-forward (at most 0.6 m/s), 1/s^2; 0 = PX4's hold alone "
+                                                    "(the default; 0.3 measured on PX4, docs/px4-sitl.md)")
     leader_setpoint: Literal["position", "velocity"] = spec(
         "position", doc="leaders: position = PX4's own position hold on the reference p_ref(t) with v0 feed-forward "
                         "(within 2 m of it; farther, the velocity law below); velocity = v0 + leader_kp (p_ref - p) "

@@ -76,7 +76,13 @@ laws:
     law: ndo_px4
     setpoint: acceleration
   px4_velocity_no_leader_i:
-    # ablation: the leaders on PX4's position hold alone (no integral on their error)
+    # the leaders on PX4's position hold alone (control.leader_ki 0, the default)
     law: ndo_px4
     setpoint: velocity
     extra: {control: {leader_ki: 0.0}}
+  px4_velocity_leader_i:
+    # the leaders' hold with the integral on their error (control.leader_ki 0.3); flown as
+    # "px4_velocity" in docs/results/px4-sitl/leader-integral, when 0.3 was the default
+    law: ndo_px4
+    setpoint: velocity
+    extra: {control: {leader_ki: 0.3}}

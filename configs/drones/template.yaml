@@ -22,7 +22,7 @@ control:
   setpoint: velocity           # velocity (what flies PX4 best) | acceleration: the law's u
   gains: {}                    # overrides of the daemon's gains (docs/daemon.md), e.g. {k1: 0.6, k2: 1.5}
   leader_kp: 1.0               # 1/s: leader feedback on its reference position (and of every hold)
-  leader_ki: 0.3               # 1/s^2: integral on the leader's error in PX4's position hold (0 = PX4's alone)
+  leader_ki: 0.0               # 1/s^2: integral on the leader's error in PX4's position hold (0 = PX4's alone; 0.3 tried on PX4)
   leader_setpoint: position    # position: PX4's position hold on the reference | velocity: v0 + leader_kp (p_ref - p)
   min_neighbours: 2            # fewer valid bearings than this for timeouts.bearing_loss_s -> hold
   trigger: frame               # frame: tick at once on a fresh camera frame (same rate bound) | tick: bearings wait for the next tick
