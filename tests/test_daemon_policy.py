@@ -98,7 +98,7 @@ def test_leader_hold_integral_removes_px4s_offset_from_its_velocity_estimate_dri
     bias = np.array([0.0, -0.45, 0.0])  # as on PX4 SIH after the climb (docs/px4-sitl.md, "Leader hold")
     ps0, st0 = _px4_hold(leader(leader_ki=0.0), bias, 15.0)
     ps1, st1 = _px4_hold(leader(leader_ki=0.3), bias, 15.0)
-    assert abs(ps0[-1, 1] + bias[1] / 0.95) < 0.01 and st0.p_int is not None and np.all(st0.p_int == 0)
+    assert abs(ps0[-1, 1] + bias[1] / 0.95) < 0.01 and st0.p_int is None  # off: no integral state
     assert np.max(np.abs(ps1[-50:, 1])) < 0.05  # the integral has taken the drift over
     assert np.allclose(st1.p_int, bias, atol=0.02)
     assert np.max(np.abs(ps1[:, 1])) < 0.5  # and the transient stays within PX4's own offset

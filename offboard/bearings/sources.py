@@ -268,8 +268,7 @@ class UdpBearingSource:
 
     def __init__(self, bind_host: str | None = None, port: int = 0, observer_id: int | None = None, *,
                  neighbours=None, max_age_s: float | None = None, max_future_s: float | None = None,
-                 unit_tol: float = 1e-3, security: BearingFeedSecurity | None = None, queue_size: int = 64,
-                 clock=clock.now):
+                 unit_tol: float = 1e-3, security: BearingFeedSecurity | None = None, queue_size: int = 64):
         self.security = security or BearingFeedSecurity()
         self.bind_host = bind_host if bind_host is not None else self.security.host
         self._port = int(port)
@@ -280,7 +279,6 @@ class UdpBearingSource:
         self._allowed = _Allowed(self.security.allowed_senders)
         self._budget = _Budget(self.security.sender_rate_hz, self.security.unproven_rate_hz)
         self._last_seq: OrderedDict = OrderedDict()  # sender host -> last accepted seq
-        self.clock = clock  # offboard.core.clock.now (the kernel's stamps are brought onto it)
         self.stats: Counter = Counter()
         self.rejected_frames: Counter = Counter()
         self.rejected_bearings: Counter = Counter()
@@ -400,7 +398,7 @@ class UdpBearingSource:
 
     def _drain(self, sock: socket.socket) -> None:
         """Read up to DRAIN_BATCH datagrams (the next wake-up reads the rest)."""
-        now = self.clock()
+        now = clock.now()
         if now - self._drops_t > KERNEL_DROPS_EVERY_S:
             self._drops_t = now
             self.refresh_kernel_drops()
@@ -409,7 +407,7 @@ class UdpBearingSource:
             self.stats["socket_errors"] += 1
 
     def _arrived(self, data: bytes, addr, arrival: float | None) -> None:
-        self.datagram(data, addr, arrival if arrival is not None and self.clock is clock.now else self.clock())
+        self.datagram(data, addr, arrival if arrival is not None else clock.now())
 
     def refresh_kernel_drops(self) -> int:
         """``stats["kernel_drops"]``: datagrams the kernel dropped on a full receive buffer, over
@@ -460,7 +458,7 @@ class UdpBearingSource:
             # the sender stamps with this host's system clock: its stamps come onto ours by its step
             wf = decode_frame(data, observer=self.observer_id, neighbours=self.neighbours, now=now,
                               max_age_s=self.max_age_s, max_future_s=self.max_future_s, unit_tol=self.unit_tol,
-                              clock_offset=clock.system_step() if self.clock is clock.now else 0.0)
+                              clock_offset=clock.system_step())
         except WireError as exc:
             return self._reject(exc.reason, addr, str(exc))
         except Exception as exc:  # never let one datagram stop the feed

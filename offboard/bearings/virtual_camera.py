@@ -390,13 +390,13 @@ class SitlVirtualCamera:
         return frames
 
     def _deliver(self, frames: list[CameraFrame], t: float) -> None:
+        t_sent = t + clock.system_step()  # the wire's stamps are on the system clock
         for fr in frames:
             self.stats["frames"] += 1
             self.stats["bearings"] += len(fr.ids)
             if self.send and self._out is not None and fr.observer in self.send_ports:
                 try:
-                    self._out.sendto(fr.encode(t + clock.system_step()),  # stamped on the system clock
-                                     (self.send_host, self.send_ports[fr.observer]))
+                    self._out.sendto(fr.encode(t_sent), (self.send_host, self.send_ports[fr.observer]))
                 except OSError:
                     self.stats["send_errors"] += 1
             if fr.observer == self.observer and self._queue is not None:

@@ -79,13 +79,12 @@ class State:
 
 def _hold_with_integral(pol: Policy, target, v_ff, p, dt: float, state: State) -> tuple[Setpoint, State]:
     """PX4's position hold at ``target`` with ``v_ff`` plus the integral of the horizontal error."""
-    if float(np.linalg.norm(v_ff)) > LEADER_INTEGRAL_AT_REST_MPS:  # tracking a moving reference: PX4's
-        return Setpoint.pos_vel(target, v_ff), State(state.v_cmd)   # loop lags it, an integral would overshoot
-    i = np.zeros(3) if state.p_int is None else state.p_int
-    if pol.leader_ki > 0 and dt > 0:
-        e = np.asarray(target, float) - p
-        i = i.copy()
-        i[:2] += pol.leader_ki * e[:2] * dt
+    # off, or tracking a moving reference (PX4's loop lags it, an integral of the lag overshoots)
+    if pol.leader_ki <= 0 or float(np.linalg.norm(v_ff)) > LEADER_INTEGRAL_AT_REST_MPS:
+        return Setpoint.pos_vel(target, v_ff), State(state.v_cmd)
+    i = np.zeros(3) if state.p_int is None else state.p_int.copy()
+    if dt > 0:
+        i[:2] += pol.leader_ki * (np.asarray(target, float) - p)[:2] * dt
         norm = float(np.hypot(i[0], i[1]))
         if norm > LEADER_INTEGRAL_MAX_MPS:
             i[:2] *= LEADER_INTEGRAL_MAX_MPS / norm
