@@ -10,6 +10,7 @@ from offboard.safety import Envelope, Mode
 ENV = Envelope(hold_kp=0.5)
 P = np.array([1.0, 1.0, -5.0])
 V = np.array([0.2, 0.0, 0.0])
+LONG_DT = 10.0  # a tick long enough for the leader's ramp to reach its law's command at once
 
 
 def leader(**kw) -> Policy:
@@ -25,7 +26,7 @@ def test_leader_waits_at_its_start_with_px4_position_hold_when_near():
     assert np.linalg.norm(P - [0, 0, -5]) < LEADER_POSITION_RANGE_M
     assert sp.kind == "position_velocity" and np.allclose(sp.position, [0, 0, -5]) and np.all(sp.velocity == 0)
     far = np.array([5.0, 0.0, -5.0])
-    sp, _ = decide(leader(), Situation(Mode.WAIT_START, far, V), st)
+    sp, _ = decide(leader(), Situation(Mode.WAIT_START, far, V, LONG_DT), st)
     assert sp.kind == "velocity" and np.allclose(sp.velocity, 0.8 * (np.array([0, 0, -5.0]) - far))
 
 
@@ -34,7 +35,7 @@ def test_velocity_only_vehicles_and_the_velocity_option_never_get_position_setpo
     for mode in (Mode.WAIT_START, Mode.FLYING):
         sp, _ = decide(pol, Situation(mode, P, V, p_ref=P + 0.1, v0=np.array([1.0, 0, 0])), State())
         assert sp.kind == "velocity"
-    sp, _ = decide(pol, Situation(Mode.FLYING, P, V, p_ref=P + [0.5, 0, 0], v0=np.array([1.0, 0, 0])), State())
+    sp, _ = decide(pol, Situation(Mode.FLYING, P, V, LONG_DT, p_ref=P + [0.5, 0, 0], v0=np.array([1.0, 0, 0])), State())
     assert np.allclose(sp.velocity, [1.0 + 0.8 * 0.5, 0, 0])
 
 
@@ -42,7 +43,7 @@ def test_flying_leader_tracks_p_ref_with_position_and_velocity_within_range():
     v0 = np.array([0.5, 0.0, 0.0])
     sp, _ = decide(leader(), Situation(Mode.FLYING, P, V, p_ref=P + [1.9, 0, 0], v0=v0), State())
     assert sp.kind == "position_velocity" and np.allclose(sp.position, P + [1.9, 0, 0]) and np.allclose(sp.velocity, v0)
-    sp, _ = decide(leader(), Situation(Mode.FLYING, P, V, p_ref=P + [2.1, 0, 0], v0=v0), State())
+    sp, _ = decide(leader(), Situation(Mode.FLYING, P, V, LONG_DT, p_ref=P + [2.1, 0, 0], v0=v0), State())
     assert sp.kind == "velocity" and np.allclose(sp.velocity, v0 + 0.8 * np.array([2.1, 0, 0]))
     nan = np.full(3, np.nan)  # unknown own position: never a position setpoint
     sp, _ = decide(leader(), Situation(Mode.FLYING, nan, V, p_ref=P, v0=v0), State())
@@ -122,3 +123,21 @@ def test_leader_hold_integral_resets_when_it_leaves_the_position_hold():
     v0 = np.array([0.3, 0.1, 0.0])
     sp, st4 = decide(pol, Situation(Mode.FLYING, P, V, 0.02, p_ref=P + [0.5, 0, 0], v0=v0), st1)
     assert sp.kind == "position_velocity" and np.allclose(sp.velocity, v0) and st4.p_int is None
+
+
+def test_a_far_leader_ramps_onto_its_velocity_law_from_its_velocity_at_the_envelopes_acceleration():
+    """A leader rejoining 3.5 m from its reference (a restarted daemon): no step to the saturated
+    speed; the command starts at the measured velocity and changes by at most max_accel * dt."""
+    pol, dt, v = leader(), 0.02, np.array([0.1, 0.0, 0.0])
+    p_ref, st, cmds = P + [3.5, 0, 0], State(), []
+    for _ in range(100):
+        sp, st = decide(pol, Situation(Mode.FLYING, P, v, dt, p_ref=p_ref, v0=np.zeros(3)), st)
+        st = after_envelope(st, ENV.apply(sp, P, v)[0])
+        cmds.append(sp.velocity)
+    cmds = np.array(cmds)
+    steps = np.linalg.norm(np.diff(np.vstack([v, cmds]), axis=0), axis=1)
+    assert steps.max() <= ENV.limits.max_accel * dt + 1e-9
+    assert np.allclose(cmds[-1], [0.8 * 3.5, 0, 0])  # the law's command after ~1 s
+    # near again: PX4's position hold, and the ramp starts afresh the next time
+    sp, st = decide(pol, Situation(Mode.FLYING, P, v, dt, p_ref=P + [0.5, 0, 0], v0=np.zeros(3)), st)
+    assert sp.kind == "position_velocity" and st.v_lead is None

@@ -6,6 +6,7 @@ import asyncio
 import logging
 import time
 
+import numpy as np
 import pytest
 
 from offboard.formation_file import load_formation
@@ -160,3 +161,26 @@ async def _until(pred, poll: float = 0.05) -> bool:
     while not pred():
         await asyncio.sleep(poll)
     return True
+
+
+async def test_the_handshake_climb_holds_the_horizontal_position_where_it_began():
+    """Zero horizontal velocity during the climb let PX4 SIH drift ~1 m with its velocity-estimate
+    error: the climb's setpoint pulls back to where the climb began (1/s, at most 0.5 m/s)."""
+    from types import SimpleNamespace
+
+    from offboard.mavlink.handshake import CLIMB_XY_MAX_MPS, _climb
+
+    state = SimpleNamespace(mode="OFFBOARD", armed=True, altitude=0.0, position=np.array([1.0, 2.0, 0.0]))
+    vehicle = SimpleNamespace(state=state, target_system=1, last_error="")
+    current: dict = {}
+    task = asyncio.create_task(_climb(vehicle, current, 5.0, 1.0, 0.3, 30.0, logging.getLogger("test")))
+    try:
+        await asyncio.sleep(0)
+        sp = current["fn"]()
+        assert np.allclose(sp.velocity, [0.0, 0.0, -1.0])  # on the spot: straight up
+        state.position, state.altitude = np.array([1.2, 1.9, -2.0]), 2.0  # drifted 0.22 m
+        assert np.allclose(current["fn"]().velocity, [-0.2, 0.1, -1.0])
+        state.position = np.array([4.0, 2.0, -2.0])  # far: clipped
+        assert np.allclose(current["fn"]().velocity, [-CLIMB_XY_MAX_MPS, 0.0, -1.0])
+    finally:
+        task.cancel()

@@ -32,7 +32,7 @@ def _fly(backend: str, out: Path) -> dict:
     return res
 
 
-def _check(res: dict, far_rejoin_allowed: bool = False) -> None:
+def _check(res: dict) -> None:
     loss_t, kill, rejoin = res["COM_OF_LOSS_T"], res["kill"], res["rejoin"]
     assert res["COM_OBL_RC_ACT"] == 5
     assert res["heartbeats_per_s"] > 5  # the observer's HEARTBEAT requests are answered: mode seen within ~50 ms
@@ -52,18 +52,11 @@ def _check(res: dict, far_rejoin_allowed: bool = False) -> None:
         assert rejoin["first_position_target_to_last_before_kill_m"] < 0.3, rejoin
         assert rejoin["first_position_target_to_vehicle_m"] < 1.5, rejoin  # where PX4 held it
         assert rejoin["largest_position_target_step_m"] < 0.3, rejoin
-    elif not far_rejoin_allowed:  # drifted out of the leader's 2 m position band: its velocity law brings it back
+    else:  # drifted out of the leader's 2 m position band: its velocity law, ramped, brings it back
         assert rejoin["largest_velocity_step_mps"] is not None and rejoin["largest_velocity_step_mps"] < 0.5, rejoin
-    else:
-        # The simulator only (a known deviation from PX4, which held within 0.35 m): with its estimate
-        # model on, the vehicle's estimated position can wander 3-4 m during HOLD and the handshake,
-        # so the leader rejoins more than 2 m from its reference and flies its saturated velocity law
-        # back (steps at the handshake's climb and at the switch to the law), never above the limit.
-        assert rejoin["max_speed_setpoint_mps"] <= 3.0 + 1e-3, rejoin
+        assert rejoin["max_speed_setpoint_mps"] <= 3.0 + 1e-3, rejoin  # the limit
         return _check_stop(res)
-    # no saturated jump (limit 3 m/s); on the simulator its estimate wander can carry the leader out of
-    # its position band after the first targets, so there only the limit holds
-    assert rejoin["max_speed_setpoint_mps"] < (3.0 + 1e-3 if far_rejoin_allowed else 2.0), rejoin
+    assert rejoin["max_speed_setpoint_mps"] < 2.0, rejoin  # near: no saturated jump (limit 3 m/s)
     _check_stop(res)
 
 
@@ -79,4 +72,4 @@ def test_sigkill_on_px4_sitl_failsafe_then_rejoin(tmp_path):
 
 @pytest.mark.timeout(240)
 def test_sigkill_on_the_simulator_matches_px4(tmp_path):
-    _check(_fly("sim", tmp_path / "sim"), far_rejoin_allowed=True)
+    _check(_fly("sim", tmp_path / "sim"))

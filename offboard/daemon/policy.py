@@ -13,6 +13,10 @@ passes the result through the safety envelope and then ``after_envelope`` (anti-
   position hold or the reference moves. PX4's position loop is proportional only, and its EKF's
   velocity drifts from its position's rate by ~0.5 m/s for seconds, which PX4 follows: its hold
   stays 0.3-0.9 m off the setpoint in its own estimate (docs/px4-sitl.md, "Leader hold").
+- A leader's velocity law (far from its reference, or ``leader_setpoint: velocity``) is ramped:
+  the command moves from the last one (or the measured velocity when the law takes over) by at
+  most the envelope's ``max_accel`` / ``max_vertical_accel`` times dt, so a leader that rejoins
+  far from its reference (a restarted daemon, a long hold) does not step to the saturated speed.
 - HOLD_BEARINGS: hold the hold point.
 - FLYING, leader: p_ref(t) + v0(t) as a position+velocity setpoint within ``position_range_m``,
   else the velocity law ``v0 + leader_kp * (p_ref - p)``.
@@ -28,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.setpoint import Setpoint
-from ..safety import Envelope, Mode
+from ..safety import Envelope, Mode, saturate
 
 LEADER_POSITION_RANGE_M = 2.0  # leaders use PX4's position hold only this close to their reference
 LEADER_INTEGRAL_MAX_MPS = 0.6  # the leader hold's integral velocity, horizontal norm
@@ -75,6 +79,18 @@ class Situation:
 class State:
     v_cmd: np.ndarray | None = None  # bearing_pd in velocity mode: the integrated command
     p_int: np.ndarray | None = None  # a leader in PX4's position hold: the integral velocity (3,)
+    v_lead: np.ndarray | None = None  # a leader on its velocity law: the ramped command (3,)
+
+
+def _leader_velocity(pol: Policy, v_des: np.ndarray, v: np.ndarray, dt: float, state: State) -> tuple[Setpoint, State]:
+    """The leader's velocity law ``v_des``, reached from the last command (or the measured velocity
+    when the law takes over) at no more than the envelope's acceleration limits."""
+    last = state.v_lead
+    if last is None:
+        last = v if np.all(np.isfinite(v)) else np.zeros(3)
+    L = pol.envelope.limits
+    v_cmd = last + saturate(v_des - last, L.max_accel * dt, L.max_vertical_accel * dt) if dt > 0 else last.copy()
+    return Setpoint.vel(v_cmd), State(state.v_cmd, None, v_cmd)
 
 
 def _hold_with_integral(pol: Policy, target, v_ff, p, dt: float, state: State) -> tuple[Setpoint, State]:
@@ -98,7 +114,7 @@ def decide(pol: Policy, x: Situation, state: State) -> tuple[Setpoint, State]:
             target = np.asarray(pol.start_position, float)
             if pol._near(target, p):  # PX4's position loop holds the start
                 return _hold_with_integral(pol, target, np.zeros(3), p, x.dt, state)
-            return Setpoint.vel(pol.leader_kp * (target - p)), State(state.v_cmd)
+            return _leader_velocity(pol, pol.leader_kp * (target - p), v, x.dt, state)
         return pol.envelope.hold(x.hold if x.hold is not None else p, p), State(state.v_cmd)
     if x.mode != Mode.FLYING:
         return pol.envelope.hold(x.hold if x.hold is not None else p, p), State(state.v_cmd)
@@ -106,7 +122,7 @@ def decide(pol: Policy, x: Situation, state: State) -> tuple[Setpoint, State]:
         if pol._near(x.p_ref, p):
             return _hold_with_integral(pol, x.p_ref, x.v0, p, x.dt, state)
         # far from the reference (or asked): the saturated velocity law brings it back
-        return Setpoint.vel(x.v0 + pol.leader_kp * (x.p_ref - np.asarray(p, float))), State(state.v_cmd)
+        return _leader_velocity(pol, x.v0 + pol.leader_kp * (x.p_ref - np.asarray(p, float)), v, x.dt, state)
     if pol.follower_setpoint == "acceleration":
         return Setpoint.acc(x.u), state
     if x.velocity_command is not None:  # ndo_backstepping (v0 + alpha), ndo_px4, bearing_plain
@@ -120,7 +136,8 @@ def decide(pol: Policy, x: Situation, state: State) -> tuple[Setpoint, State]:
 
 
 def after_envelope(state: State, safe: Setpoint) -> State:
-    """Anti-windup: the integrated command follows what the envelope let through."""
-    if state.v_cmd is not None and safe.velocity is not None:
-        return State(safe.velocity.copy(), state.p_int)
-    return state
+    """Anti-windup: the integrated command and the leader's ramp follow what the envelope let through."""
+    if safe.velocity is None or (state.v_cmd is None and state.v_lead is None):
+        return state
+    return State(None if state.v_cmd is None else safe.velocity.copy(), state.p_int,
+                 None if state.v_lead is None else safe.velocity.copy())

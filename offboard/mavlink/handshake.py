@@ -24,6 +24,8 @@ from .px4 import MavlinkVehicle, SysidMismatch
 from .setpoints import Setpoint, SetpointError, send_setpoint, velocity
 
 _log = logging.getLogger(__name__)
+CLIMB_XY_KP = 1.0  # 1/s: the climb's horizontal position hold
+CLIMB_XY_MAX_MPS = 0.5
 
 
 class HandshakeError(RuntimeError):
@@ -137,17 +139,39 @@ async def _leave_defined(vehicle: MavlinkVehicle, log: logging.Logger) -> None:
                   "offboard-loss failsafe (COM_OBL_RC_ACT) takes over", vehicle.target_system, s.mode)
 
 
+def xy_hold(state, xy0: list) -> tuple[float, float]:
+    """Horizontal velocity back to ``xy0`` (filled with the first known position; ``CLIMB_XY_KP``,
+    at most ``CLIMB_XY_MAX_MPS``); zero while the position is unknown."""
+    x, y = float(state.position[0]), float(state.position[1])
+    if not (math.isfinite(x) and math.isfinite(y)):
+        return 0.0, 0.0
+    if not xy0:
+        xy0.extend((x, y))
+    vx, vy = CLIMB_XY_KP * (xy0[0] - x), CLIMB_XY_KP * (xy0[1] - y)
+    n = math.hypot(vx, vy)
+    return (vx, vy) if n <= CLIMB_XY_MAX_MPS else (vx * CLIMB_XY_MAX_MPS / n, vy * CLIMB_XY_MAX_MPS / n)
+
+
+def climb_velocity(state, climb_to: float, speed: float, xy0: list) -> tuple[float, float, float]:
+    """The climb's velocity (NED): up at ``speed``, slowing to 0.2 ``speed`` near ``climb_to`` (m
+    above home; slowly while the height is unknown), holding the horizontal position where it began
+    (``xy_hold``). Used by both backends' handshakes."""
+    err = climb_to - state.altitude
+    vz = -0.2 * speed if math.isnan(err) else (-max(min(speed, err), 0.2 * speed) if err > 0 else 0.0)
+    return (*xy_hold(state, xy0), vz)
+
+
 async def _climb(vehicle: MavlinkVehicle, current: dict, climb_to: float, speed: float, tol: float,
                  timeout: float, log: logging.Logger) -> bool:
-    """Stream a vertical climb (vz = -speed, slowing near the target) until within ``tol``."""
+    """Stream a vertical climb (vz = -speed, slowing near the target) until within ``tol``, holding
+    the horizontal position where the climb began (``CLIMB_XY_KP``, at most ``CLIMB_XY_MAX_MPS``):
+    zero horizontal velocity would let the vehicle drift with PX4's velocity-estimate error (on
+    PX4 SIH up to ~1 m during a 5 m climb)."""
     sysid = vehicle.target_system
+    xy0: list = []  # the horizontal position where the climb began (once known)
 
     def climb_sp() -> Setpoint:
-        err = climb_to - vehicle.state.altitude
-        if math.isnan(err):  # no LOCAL_POSITION_NED yet: climb slowly
-            return velocity((0.0, 0.0, -0.2 * speed))
-        vz = -max(min(speed, err), 0.2 * speed) if err > 0 else 0.0
-        return velocity((0.0, 0.0, vz))
+        return velocity(climb_velocity(vehicle.state, climb_to, speed, xy0))
 
     current["fn"] = climb_sp
     log.info("sysid %s: climbing to %.1f m (now %.1f m)", sysid, climb_to, vehicle.state.altitude)
@@ -159,7 +183,7 @@ async def _climb(vehicle: MavlinkVehicle, current: dict, climb_to: float, speed:
                                   f"armed {s.armed}; auto-disarm after COM_DISARM_PRFLT?)")
             return False
         if s.altitude >= climb_to - tol:
-            current["fn"] = lambda: velocity((0.0, 0.0, 0.0))
+            current["fn"] = lambda: velocity((*xy_hold(vehicle.state, xy0), 0.0))  # until the caller's loop takes over
             log.info("sysid %s: reached %.2f m", sysid, s.altitude)
             return True
         await asyncio.sleep(0.05)

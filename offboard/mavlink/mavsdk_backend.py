@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from .handshake import climb_velocity
 from .setpoints import SetpointError, SetpointSender, checked, vec3
 from ..core import clock
 
@@ -338,11 +339,10 @@ class MavsdkVehicle:
                     continue
                 log.info("sysid %s: armed (MAVSDK telemetry)", sysid)
             if climb_to is not None and not st.altitude >= climb_to - climb_tolerance:
-                end = time.monotonic() + climb_timeout
+                end, xy0 = time.monotonic() + climb_timeout, []
                 while not st.altitude >= climb_to - climb_tolerance and time.monotonic() < end \
                         and st.mode == "OFFBOARD":
-                    gap = climb_to - st.altitude if math.isfinite(st.altitude) else climb_to
-                    await self.backend.send_velocity((0.0, 0.0, -min(climb_speed, max(0.3, gap))))
+                    await self.backend.send_velocity(climb_velocity(st, climb_to, climb_speed, xy0))
                     await asyncio.sleep(period)
                 await push_hold()
                 if not st.altitude >= climb_to - climb_tolerance:
