@@ -141,3 +141,14 @@ def test_a_far_leader_ramps_onto_its_velocity_law_from_its_velocity_at_the_envel
     # near again: PX4's position hold, and the ramp starts afresh the next time
     sp, st = decide(pol, Situation(Mode.FLYING, P, v, dt, p_ref=P + [0.5, 0, 0], v0=np.zeros(3)), st)
     assert sp.kind == "position_velocity" and st.v_lead is None
+
+
+def test_the_leaders_ramp_takes_over_from_the_velocity_command_sent_last():
+    """After the handshake's hold streamed 2 m/s (its estimate wandered from the hold point), the
+    law goes on from that command, not from the measured velocity: no step on the wire."""
+    pol, sent = leader(), np.array([0.0, 2.0, 0.0])
+    x = Situation(Mode.FLYING, P, np.array([0.0, 0.5, 0.0]), 0.02, p_ref=P + [0.0, 3.0, 0.0], v0=np.zeros(3), v_last=sent)
+    sp, st = decide(pol, x, State())
+    assert np.linalg.norm(sp.velocity - sent) <= ENV.limits.max_accel * 0.02 + 1e-9
+    sp, _ = decide(pol, Situation(Mode.FLYING, P, x.v, 0.02, p_ref=x.p_ref, v0=np.zeros(3)), State())
+    assert np.linalg.norm(sp.velocity - x.v) <= ENV.limits.max_accel * 0.02 + 1e-9  # nothing sent: from the measured velocity

@@ -177,10 +177,33 @@ async def test_the_handshake_climb_holds_the_horizontal_position_where_it_began(
     try:
         await asyncio.sleep(0)
         sp = current["fn"]()
-        assert np.allclose(sp.velocity, [0.0, 0.0, -1.0])  # on the spot: straight up
+        assert np.allclose(sp.velocity[:2], 0.0) and -0.051 < sp.velocity[2] < 0  # on the spot; up, ramping
+        await asyncio.sleep(1.2)
+        assert np.allclose(current["fn"]().velocity, [0.0, 0.0, -1.0])  # at climb speed after ~1 s
         state.position, state.altitude = np.array([1.2, 1.9, -2.0]), 2.0  # drifted 0.22 m
+        await asyncio.sleep(0.3)
         assert np.allclose(current["fn"]().velocity, [-0.2, 0.1, -1.0])
         state.position = np.array([4.0, 2.0, -2.0])  # far: clipped
+        await asyncio.sleep(0.6)
         assert np.allclose(current["fn"]().velocity, [-CLIMB_XY_MAX_MPS, 0.0, -1.0])
+    finally:
+        task.cancel()
+
+
+async def test_the_climb_continues_from_the_hold_streamed_before_it():
+    """A restarted daemon's hold streamed 0.5 m/s toward its hold point when the climb began: the
+    climb's command starts there and changes at CLIMB_ACCEL_MPS2, so the stream has no step."""
+    from types import SimpleNamespace
+
+    from offboard.mavlink.handshake import CLIMB_ACCEL_MPS2, CLIMB_FIRST_STEP_S, _climb
+
+    state = SimpleNamespace(mode="OFFBOARD", armed=True, altitude=4.0, position=np.array([0.0, 0.0, -4.0]))
+    vehicle = SimpleNamespace(state=state, target_system=1, last_error="")
+    current: dict = {"fn": lambda: sps.velocity((0.0, 0.5, 0.0))}
+    task = asyncio.create_task(_climb(vehicle, current, 5.0, 1.0, 0.3, 30.0, logging.getLogger("test")))
+    try:
+        await asyncio.sleep(0)
+        first = current["fn"]().velocity
+        assert np.linalg.norm(first - [0.0, 0.5, 0.0]) <= CLIMB_ACCEL_MPS2 * CLIMB_FIRST_STEP_S + 1e-9
     finally:
         task.cancel()

@@ -48,15 +48,16 @@ def _check(res: dict) -> None:
     # PX4's offboard loss is a mode fallback: the user's OFFBOARD comes back by itself with the first
     # setpoints (PX4: 40-70 ms), before the daemon's handshake asks for it (after 1.2 s of stream)
     assert rejoin["first_setpoint_to_offboard_s"] < 0.6, rejoin
+    # no jump, on PX4 and on the simulator alike: the leader's position targets go on from the one
+    # before the kill, its velocity commands change smoothly (the velocity law is ramped from the
+    # handshake's hold), and nothing exceeds the limit. Where it finds itself far from its reference
+    # (PX4's estimate can wander in HOLD; the simulator's model more), it flies back at up to the limit.
     if rejoin["first_position_target_to_last_before_kill_m"] is not None:
         assert rejoin["first_position_target_to_last_before_kill_m"] < 0.3, rejoin
-        assert rejoin["first_position_target_to_vehicle_m"] < 1.5, rejoin  # where PX4 held it
         assert rejoin["largest_position_target_step_m"] < 0.3, rejoin
-    else:  # drifted out of the leader's 2 m position band: its velocity law, ramped, brings it back
-        assert rejoin["largest_velocity_step_mps"] is not None and rejoin["largest_velocity_step_mps"] < 0.5, rejoin
-        assert rejoin["max_speed_setpoint_mps"] <= 3.0 + 1e-3, rejoin  # the limit
-        return _check_stop(res)
-    assert rejoin["max_speed_setpoint_mps"] < 2.0, rejoin  # near: no saturated jump (limit 3 m/s)
+    if rejoin["largest_velocity_step_mps"] is not None:
+        assert rejoin["largest_velocity_step_mps"] < 0.5, rejoin
+    assert rejoin["max_speed_setpoint_mps"] <= 3.0 + 1e-3, rejoin  # limits.max_speed
     _check_stop(res)
 
 

@@ -260,13 +260,14 @@ async def run(out: Path, backend: str, obl_act: int, first: int | None, lead: fl
             raise RuntimeError(f"the restarted daemon did not re-enter OFFBOARD: {obs.mode()}")
         await asyncio.sleep(5.0)
         mode_flying = obs.mode()[1]
+        t_stop = time.time()  # the rejoin's window ends here: the on-stop hold is not part of it
         procs[1].send_signal(signal.SIGINT)
         for _ in range(300):
             if procs[1].poll() is not None:
                 break
             await asyncio.sleep(0.1)
         await asyncio.sleep(1.5)
-        sps = [sp for sp in relay.after(t_restart) if sp[0] < t_off + 5.0]
+        sps = [sp for sp in relay.after(t_restart) if sp[0] < t_stop]
         masks = np.array([sp[1] for sp in sps], int)
         pos_used, vel_used = (masks & 7) == 0, (masks & 56) == 0  # type_mask ignore bits (PX4 facts)
         pos = np.array([sp[2:5] for sp in sps])[pos_used]
@@ -288,7 +289,8 @@ async def run(out: Path, backend: str, obl_act: int, first: int | None, lead: fl
             "first_position_target_to_vehicle_m": norm(pos[0] - pos_at_restart[1:4]) if len(pos) else None,
             "first_position_target_to_last_before_kill_m": norm(pos[0] - last_pos) if len(pos) else None,
             "largest_position_target_step_m": largest_step(pos),
-            "largest_velocity_step_mps": largest_step(vel),
+            # between consecutive velocity commands (a position target's velocity is feed-forward)
+            "largest_velocity_step_mps": largest_step(np.array([sp[5:8] for sp in sps])[vel_used & ~pos_used]),
             "max_speed_setpoint_mps": round(float(np.max(np.linalg.norm(vel, axis=1))), 3) if len(vel) else None,
             "setpoint_kinds": sorted({int(m) for m in masks}), "setpoints_first_5s": len(sps)}
         res["stop"] = {"exit_code": procs[1].returncode, "final_mode": obs.mode()[1]}

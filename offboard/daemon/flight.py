@@ -266,7 +266,7 @@ def tick(d, mono: float, now: float, tm: float | None) -> None:
             # p_ref(t) = p_start + integral of v0 from the *shared* start: a leader that joins
             # late catches up (saturated), so the leaders stay where the formation needs them
             ls.tracker = LeaderTracker(cfg.reference, np.asarray(p_start, float), cfg.control.leader_kp)
-        x = policy.Situation(mode, p, v, dt, d.hold_point, p_ref=ls.tracker.p_ref(tm), v0=v0)
+        x = policy.Situation(mode, p, v, dt, d.hold_point, p_ref=ls.tracker.p_ref(tm), v0=v0, v_last=d.last_velocity)
     elif mode == Mode.FLYING:
         ctrl = d.ctrl
         u = np.asarray(ctrl.step(dt, snap.g, snap.valid, v[None], v0[None], v0_dot[None], age=snap.age))[0]
@@ -278,7 +278,7 @@ def tick(d, mono: float, now: float, tm: float | None) -> None:
             vc = np.asarray(ctrl.velocity_command)[0]
         x = policy.Situation(mode, p, v, dt, d.hold_point, u=u, velocity_command=vc)
     else:
-        x = policy.Situation(mode, p, v, dt, d.hold_point)
+        x = policy.Situation(mode, p, v, dt, d.hold_point, v_last=d.last_velocity)
     sp, ls.policy = policy.decide(d.policy, x, ls.policy)
 
     safe, reasons = d.envelope.apply(sp, p, v, hold_position=d.hold_point)
@@ -294,6 +294,7 @@ def tick(d, mono: float, now: float, tm: float | None) -> None:
     else:
         d.reported.discard("fence")
     ls.policy = policy.after_envelope(ls.policy, safe)
+    d.last_velocity = safe.velocity if safe.kind == "velocity" else None
     try:
         d.sender.send(safe, time.monotonic())
     except SetpointError as exc:  # cannot happen after the envelope; logged, never sent

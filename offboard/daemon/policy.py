@@ -14,7 +14,8 @@ passes the result through the safety envelope and then ``after_envelope`` (anti-
   velocity drifts from its position's rate by ~0.5 m/s for seconds, which PX4 follows: its hold
   stays 0.3-0.9 m off the setpoint in its own estimate (docs/px4-sitl.md, "Leader hold").
 - A leader's velocity law (far from its reference, or ``leader_setpoint: velocity``) is ramped:
-  the command moves from the last one (or the measured velocity when the law takes over) by at
+  the command moves from the last one (when the law takes over: the velocity command sent last,
+  a hold's or the handshake's, else the measured velocity) by at
   most the envelope's ``max_accel`` / ``max_vertical_accel`` times dt, so a leader that rejoins
   far from its reference (a restarted daemon, a long hold) does not step to the saturated speed.
 - HOLD_BEARINGS: hold the hold point.
@@ -73,6 +74,7 @@ class Situation:
     v0: np.ndarray | None = None
     u: np.ndarray | None = None
     velocity_command: np.ndarray | None = None
+    v_last: np.ndarray | None = None  # the velocity command sent last (a hold's, the handshake's), if any
 
 
 @dataclass(frozen=True)
@@ -82,12 +84,13 @@ class State:
     v_lead: np.ndarray | None = None  # a leader on its velocity law: the ramped command (3,)
 
 
-def _leader_velocity(pol: Policy, v_des: np.ndarray, v: np.ndarray, dt: float, state: State) -> tuple[Setpoint, State]:
-    """The leader's velocity law ``v_des``, reached from the last command (or the measured velocity
-    when the law takes over) at no more than the envelope's acceleration limits."""
-    last = state.v_lead
+def _leader_velocity(pol: Policy, v_des: np.ndarray, x: Situation, state: State) -> tuple[Setpoint, State]:
+    """The leader's velocity law ``v_des``, reached from its last command (when the law takes over:
+    the velocity command sent last, else the measured velocity) at no more than the envelope's
+    acceleration limits."""
+    last, dt = state.v_lead, x.dt
     if last is None:
-        last = v if np.all(np.isfinite(v)) else np.zeros(3)
+        last = next((u for u in (x.v_last, x.v) if u is not None and np.all(np.isfinite(u))), np.zeros(3))
     L = pol.envelope.limits
     v_cmd = last + saturate(v_des - last, L.max_accel * dt, L.max_vertical_accel * dt) if dt > 0 else last.copy()
     return Setpoint.vel(v_cmd), State(state.v_cmd, None, v_cmd)
@@ -114,7 +117,7 @@ def decide(pol: Policy, x: Situation, state: State) -> tuple[Setpoint, State]:
             target = np.asarray(pol.start_position, float)
             if pol._near(target, p):  # PX4's position loop holds the start
                 return _hold_with_integral(pol, target, np.zeros(3), p, x.dt, state)
-            return _leader_velocity(pol, pol.leader_kp * (target - p), v, x.dt, state)
+            return _leader_velocity(pol, pol.leader_kp * (target - p), x, state)
         return pol.envelope.hold(x.hold if x.hold is not None else p, p), State(state.v_cmd)
     if x.mode != Mode.FLYING:
         return pol.envelope.hold(x.hold if x.hold is not None else p, p), State(state.v_cmd)
@@ -122,7 +125,7 @@ def decide(pol: Policy, x: Situation, state: State) -> tuple[Setpoint, State]:
         if pol._near(x.p_ref, p):
             return _hold_with_integral(pol, x.p_ref, x.v0, p, x.dt, state)
         # far from the reference (or asked): the saturated velocity law brings it back
-        return _leader_velocity(pol, x.v0 + pol.leader_kp * (x.p_ref - np.asarray(p, float)), v, x.dt, state)
+        return _leader_velocity(pol, x.v0 + pol.leader_kp * (x.p_ref - np.asarray(p, float)), x, state)
     if pol.follower_setpoint == "acceleration":
         return Setpoint.acc(x.u), state
     if x.velocity_command is not None:  # ndo_backstepping (v0 + alpha), ndo_px4, bearing_plain

@@ -110,6 +110,7 @@ class Daemon:
         self.sender = None
         self.outcome = Outcome()
         self.hold_point: np.ndarray | None = None
+        self.last_velocity: np.ndarray | None = None  # the velocity command streamed last (None: other kinds)
         self.loop_state = LoopState()
         self.reported: set = set()  # kinds of problems already logged once
         self.fresh_frame = False  # control.trigger frame: a frame came in since the last tick
@@ -240,6 +241,7 @@ class Daemon:
             else:
                 sp = Setpoint.vel(np.zeros(3))
             safe, _ = self.envelope.apply(sp, p, v)
+            self.last_velocity = safe.velocity if safe.kind == "velocity" else None
             try:
                 return safe.check()
             except SetpointError:

@@ -26,6 +26,8 @@ from .setpoints import Setpoint, SetpointError, send_setpoint, velocity
 _log = logging.getLogger(__name__)
 CLIMB_XY_KP = 1.0  # 1/s: the climb's horizontal position hold
 CLIMB_XY_MAX_MPS = 0.5
+CLIMB_ACCEL_MPS2 = 1.0  # the climb's velocity command changes no faster (from the hold before it)
+CLIMB_FIRST_STEP_S = 0.05  # the first command's step: one period of the 20 Hz handshake stream
 
 
 class HandshakeError(RuntimeError):
@@ -139,26 +141,47 @@ async def _leave_defined(vehicle: MavlinkVehicle, log: logging.Logger) -> None:
                   "offboard-loss failsafe (COM_OBL_RC_ACT) takes over", vehicle.target_system, s.mode)
 
 
-def xy_hold(state, xy0: list) -> tuple[float, float]:
-    """Horizontal velocity back to ``xy0`` (filled with the first known position; ``CLIMB_XY_KP``,
-    at most ``CLIMB_XY_MAX_MPS``); zero while the position is unknown."""
+class ClimbState:
+    """The climb's memory: where it began horizontally (``xy0``, once known), its last velocity
+    command ``v`` (start: the command streamed before the climb, so it continues from it) and when
+    it was made (the command changes at no more than ``CLIMB_ACCEL_MPS2``)."""
+
+    def __init__(self, v_before=None) -> None:
+        self.xy0: tuple[float, float] | None = None
+        v = (0.0, 0.0, 0.0) if v_before is None else tuple(float(c) for c in v_before)
+        self.v = v if all(map(math.isfinite, v)) else (0.0, 0.0, 0.0)
+        self.t: float | None = None
+
+
+def xy_hold(state, cs: ClimbState) -> tuple[float, float]:
+    """Horizontal velocity back to where the climb began (``CLIMB_XY_KP``, at most
+    ``CLIMB_XY_MAX_MPS``); zero while the position is unknown."""
     x, y = float(state.position[0]), float(state.position[1])
     if not (math.isfinite(x) and math.isfinite(y)):
         return 0.0, 0.0
-    if not xy0:
-        xy0.extend((x, y))
-    vx, vy = CLIMB_XY_KP * (xy0[0] - x), CLIMB_XY_KP * (xy0[1] - y)
+    if cs.xy0 is None:
+        cs.xy0 = (x, y)
+    vx, vy = CLIMB_XY_KP * (cs.xy0[0] - x), CLIMB_XY_KP * (cs.xy0[1] - y)
     n = math.hypot(vx, vy)
     return (vx, vy) if n <= CLIMB_XY_MAX_MPS else (vx * CLIMB_XY_MAX_MPS / n, vy * CLIMB_XY_MAX_MPS / n)
 
 
-def climb_velocity(state, climb_to: float, speed: float, xy0: list) -> tuple[float, float, float]:
+def climb_velocity(state, climb_to: float, speed: float, cs: ClimbState,
+                   now: float | None = None) -> tuple[float, float, float]:
     """The climb's velocity (NED): up at ``speed``, slowing to 0.2 ``speed`` near ``climb_to`` (m
     above home; slowly while the height is unknown), holding the horizontal position where it began
-    (``xy_hold``). Used by both backends' handshakes."""
+    (``xy_hold``), reached from the last command at no more than ``CLIMB_ACCEL_MPS2`` (no step from
+    the hold streamed before it). Used by both backends' handshakes."""
+    now = time.monotonic() if now is None else now
     err = climb_to - state.altitude
     vz = -0.2 * speed if math.isnan(err) else (-max(min(speed, err), 0.2 * speed) if err > 0 else 0.0)
-    return (*xy_hold(state, xy0), vz)
+    want = (*xy_hold(state, cs), vz)
+    dv_max = CLIMB_ACCEL_MPS2 * (CLIMB_FIRST_STEP_S if cs.t is None else max(now - cs.t, 0.0))
+    d = [w - v for w, v in zip(want, cs.v)]
+    n = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    k = 1.0 if n <= dv_max else dv_max / n
+    cs.v, cs.t = tuple(v + k * e for v, e in zip(cs.v, d)), now
+    return cs.v
 
 
 async def _climb(vehicle: MavlinkVehicle, current: dict, climb_to: float, speed: float, tol: float,
@@ -168,10 +191,11 @@ async def _climb(vehicle: MavlinkVehicle, current: dict, climb_to: float, speed:
     zero horizontal velocity would let the vehicle drift with PX4's velocity-estimate error (on
     PX4 SIH up to ~1 m during a 5 m climb)."""
     sysid = vehicle.target_system
-    xy0: list = []  # the horizontal position where the climb began (once known)
+    before = current["fn"]() if current.get("fn") is not None else None
+    cs = ClimbState(before.velocity if before is not None and before.kind == "velocity" else None)
 
     def climb_sp() -> Setpoint:
-        return velocity(climb_velocity(vehicle.state, climb_to, speed, xy0))
+        return velocity(climb_velocity(vehicle.state, climb_to, speed, cs))
 
     current["fn"] = climb_sp
     log.info("sysid %s: climbing to %.1f m (now %.1f m)", sysid, climb_to, vehicle.state.altitude)
@@ -183,7 +207,7 @@ async def _climb(vehicle: MavlinkVehicle, current: dict, climb_to: float, speed:
                                   f"armed {s.armed}; auto-disarm after COM_DISARM_PRFLT?)")
             return False
         if s.altitude >= climb_to - tol:
-            current["fn"] = lambda: velocity((*xy_hold(vehicle.state, xy0), 0.0))  # until the caller's loop takes over
+            current["fn"] = lambda: velocity((*xy_hold(vehicle.state, cs), 0.0))  # until the caller's loop takes over
             log.info("sysid %s: reached %.2f m", sysid, s.altitude)
             return True
         await asyncio.sleep(0.05)

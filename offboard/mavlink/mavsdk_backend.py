@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from .handshake import climb_velocity
+from .handshake import ClimbState, climb_velocity
 from .setpoints import SetpointError, SetpointSender, checked, vec3
 from ..core import clock
 
@@ -339,10 +339,10 @@ class MavsdkVehicle:
                     continue
                 log.info("sysid %s: armed (MAVSDK telemetry)", sysid)
             if climb_to is not None and not st.altitude >= climb_to - climb_tolerance:
-                end, xy0 = time.monotonic() + climb_timeout, []
+                end, cs = time.monotonic() + climb_timeout, ClimbState()
                 while not st.altitude >= climb_to - climb_tolerance and time.monotonic() < end \
                         and st.mode == "OFFBOARD":
-                    await self.backend.send_velocity(climb_velocity(st, climb_to, climb_speed, xy0))
+                    await self.backend.send_velocity(climb_velocity(st, climb_to, climb_speed, cs))
                     await asyncio.sleep(period)
                 await push_hold()
                 if not st.altitude >= climb_to - climb_tolerance:
